@@ -1,0 +1,211 @@
+"""The ``nima`` command.
+
+Subcommands:
+  identify   NIMA offline on a CSV recording, as the follower and the leader would run it
+  synth      write a recording of the simulated tissue (known nonlinear impedance)
+  demo       synthesise a recording and compare NIMA, IMA and the two gates on it
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+EXIT_BAD_INPUT = 2
+
+
+def parse_orders(text: str) -> tuple[int, ...]:
+    """'1-5', '1,3,5' or '2' → orders; each in 1..5."""
+    orders: set[int] = set()
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if "-" in part:
+                lo, hi = (int(x) for x in part.split("-", 1))
+                orders.update(range(lo, hi + 1))
+            else:
+                orders.add(int(part))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"orders must look like 1-5 or 1,2,3, got {text!r}") from None
+    if not orders or min(orders) < 1 or max(orders) > 5:
+        raise argparse.ArgumentTypeError(f"orders must lie in 1..5, got {text!r}")
+    return tuple(sorted(orders))
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0 and np.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value >= 0 and np.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def _add_method_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("method")
+    g.add_argument("--delay-s", type=_non_negative, default=0.0, help="one-way delay between follower and leader [s] (default 0)")
+    g.add_argument("--window-s", type=_positive, default=0.3, help="identification window [s] (default 0.3, the thesis' δt)")
+    g.add_argument("--orders", type=parse_orders, default=(1, 2, 3, 4, 5), help="polynomial orders to choose from, e.g. 1-5 (NIMA, default) or 1 (IMA)")
+    g.add_argument("--gate", choices=("presence", "velocity"), default="presence",
+                   help="presence: force while the handle is held (the 'held' column; without it the handle counts as held). "
+                        "velocity: the thesis' rule, no force below 1 mm/s, made smooth (default presence)")
+    g.add_argument("--motion-def", choices=("contact_onset", "increment"), default="contact_onset",
+                   help="motion variable u: displacement since contact onset (default) or the thesis' literal increment over --increment-s")
+    g.add_argument("--increment-s", type=_positive, default=0.3, help="lag of the increment definition [s] (default 0.3)")
+    g.add_argument("--selection", choices=("holdout", "bic"), default="holdout", help="order selection: error on the newest held-out samples (default) or BIC")
+    g.add_argument("--update-hz", type=_positive, default=100.0, help="rate at which the follower publishes a model [Hz] (default 100)")
+    g.add_argument("--max-force-n", type=_positive, default=8.0, help="largest rendered force [N] (default 8)")
+
+
+def offline_config(args: argparse.Namespace):
+    from nima_app.offline import OfflineConfig
+    from shared.motion import MotionConfig
+    from shared.nima import IdentifyConfig, RenderConfig
+
+    holdout = min(0.06, 0.2 * args.window_s)
+    return OfflineConfig(
+        identify=IdentifyConfig(window_s=args.window_s, orders=args.orders, selection=args.selection, holdout_s=holdout),
+        motion=MotionConfig(definition=args.motion_def, increment_s=args.increment_s),
+        render=RenderConfig(gate=args.gate, max_force_n=args.max_force_n),
+        delay_s=args.delay_s,
+        update_hz=args.update_hz,
+    )
+
+
+def _run_with_progress(rec, config, label: str):
+    from tqdm import tqdm
+
+    from nima_app.offline import run_offline
+
+    n = len(rec.t_s)
+    with tqdm(total=n, desc=label, unit="sample", disable=None, leave=False, mininterval=0.5) as bar:
+        step = max(n // 200, 1)
+        return run_offline(rec.t_s, rec.pos_m, rec.force_n, rec.held, config,
+                           progress=lambda j: bar.update(step) if j % step == step - 1 else None)
+
+
+def summarize(rec, result, args: argparse.Namespace, reference_n: np.ndarray | None = None) -> dict:
+    from nima_app.metrics import error_stats, kickback, phase_stats
+
+    reference_n = rec.force_n if reference_n is None else reference_n
+    summary = {
+        "rows": int(len(rec.t_s)),
+        "duration_s": float(rec.t_s[-1] - rec.t_s[0]),
+        "method": {"orders": list(args.orders), "window_s": args.window_s, "delay_s": args.delay_s, "gate": args.gate,
+                   "motion_def": args.motion_def, "selection": args.selection, "update_hz": args.update_hz},
+        "windows": int(len(result.window_orders)),
+        "order_histogram": result.order_histogram(),
+        "nonlinear_fraction": result.nonlinear_fraction,
+        "mae_n": error_stats(result.force_n, reference_n)["mae_n"],
+        "mae_axis_n": [float(x) for x in np.mean(np.abs(result.force_n - reference_n), axis=0)],
+    }
+    if rec.phase is not None:
+        summary["phases"] = phase_stats(result.force_n, reference_n, rec.phase)
+    if rec.held is not None:
+        summary["kickback"] = kickback(rec.t_s, result.force_n, rec.held)
+    return summary
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    from nima_app.recording_csv import RecordingError, read_recording, write_atomically, write_rendered
+
+    try:
+        rec = read_recording(args.input)
+        config = offline_config(args)
+    except (RecordingError, ValueError) as exc:
+        print(f"nima identify: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    result = _run_with_progress(rec, config, "identify")
+    try:
+        write_rendered(args.output, rec.t_s, result.force_n, result.orders)
+        summary = summarize(rec, result, args)
+        summary["input"] = str(args.input)
+        if args.json:
+            write_atomically(args.json, lambda h: json.dump(summary, h, indent=2))
+    except OSError as exc:
+        print(f"nima identify: error: cannot write output: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    hist = summary["order_histogram"]["all"]
+    print(f"{summary['rows']} rows, {summary['windows']} windows; chosen N=1..5: {hist}; "
+          f"nonlinear {summary['nonlinear_fraction']:.0%}; MAE {summary['mae_n']:.4f} N")
+    return 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from follower.world import PHASES, synthesize
+    from nima_app.recording_csv import write_recording
+
+    rec = synthesize(seed=args.seed, noise_n=args.noise_n, rate_hz=args.rate_hz)
+    extra = {f"true_f{a}_n": rec.true_force_n[:, i] for i, a in enumerate("xyz")}
+    try:
+        write_recording(args.output, rec.t_s, rec.pos_m, rec.force_n, rec.held, np.array(PHASES)[rec.phase], extra)
+    except OSError as exc:
+        print(f"nima synth: error: cannot write {args.output}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(f"wrote {len(rec.t_s)} samples ({rec.t_s[-1]:.1f} s, noise {args.noise_n} N) to {args.output}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from nima_app.demo import run_demo
+
+    return run_demo(Path(args.out), seed=args.seed, delay_s=args.delay_s)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nima", description="NIMA teleoperation: force feedback by nonlinear impedance matching.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("identify", help="run NIMA offline on a CSV recording",
+                       description="Identify and render NIMA causally on a recording: parameters used at time t come only from "
+                                   "samples with time <= t - delay. INPUT needs a header with t_s,x_m,y_m,z_m,fx_n,fy_n,fz_n "
+                                   "(optional held 0/1, phase label). OUTPUT gets t_s,fx_n,fy_n,fz_n,order_x,order_y,order_z. "
+                                   "Bad input: one-line error, exit code 2, no output written.")
+    p.add_argument("input", help="recording CSV")
+    p.add_argument("-o", "--output", required=True, help="rendered-force CSV to write")
+    p.add_argument("--json", help="write a summary (order histogram, nonlinear fraction, MAE, per phase) to this file")
+    _add_method_options(p)
+    p.set_defaults(func=cmd_identify)
+
+    p = sub.add_parser("synth", help="write a recording of the simulated nonlinear tissue",
+                       description="Hunt-Crossley tissue, scripted free / contact / hold / released phases, sensor noise; "
+                                   "columns of nima identify plus held, phase and the noise-free true force.")
+    p.add_argument("output", help="CSV to write")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise-n", type=_non_negative, default=0.03, help="sensor noise SD per axis [N] (default 0.03)")
+    p.add_argument("--rate-hz", type=_positive, default=2000.0, help="sensor rate [Hz] (default 2000, the Bota SensONE's)")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("demo", help="NIMA vs IMA, presence vs velocity gate, on the simulated tissue",
+                       description="Synthesises a recording, runs NIMA and IMA with both gates, prints a table per phase and "
+                                   "writes CSVs, summary.json and a plot into --out.")
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--delay-s", type=_non_negative, default=0.0, help="one-way delay [s] (default 0)")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,751 @@
+"""Nonlinear Impedance Matching (NIMA): identification on the follower, rendering on the leader.
+
+Thesis §2.3.3 / §3.3.2. Per axis i the tip force is a polynomial of the motion basis
+s = (u, u̇, ü) of that axis (no cross-talk, eq. 16):
+
+    f_i = m_i · u*_N,   u*_N = (u, u̇, ü, u², u̇², ü², …, u^N, u̇^N, ü^N)   (eq. 15, 3N terms)
+
+identified over a rolling window (``window_s`` = 0.3 s) by least squares (eq. 17-20) for
+N = 1…5, one N chosen per axis and window. IMA is the same code with N fixed to 1.
+
+Choices the thesis leaves open, made here:
+
+* **Scaled features.** u in metres to the 5th power is ~1e-15, and its Gram entries ~1e-30.
+  Each quantity is divided by a fixed scale (1 mm, 10 mm/s, 100 mm/s² by default) before it is
+  raised to a power, and the parameters on the wire are newtons per scaled feature.
+* **Solve.** The window's normal equations are equilibrated (unit diagonal), factored once
+  per axis by a slightly shifted Cholesky (whose leading blocks serve the lower orders) and
+  refined against statistics kept in extended precision: the least-squares solution of
+  eq. 17-20 where the window determines it, a regularised one where it does not, without ever
+  inverting X̂X̂ᵀ. A quantity whose RMS over the window
+  is below ``motion_floor`` (in scaled units) is left out altogether, so a window without motion
+  gives exactly zero parameters and zero force.
+* **Sufficient statistics.** Gram matrix Σφφᵀ, Σφf and Σf² per axis, updated by the newest
+  sample and down-dated by the oldest: an update costs O(p²), p = 15. The order-N problem is the
+  leading 3N×3N block of the N = 5 one. To bound rounding drift the statistics are rebuilt from
+  the stored rows once per window length of updates (amortised O(p²) as well).
+* **Order selection.** The models are nested, so the window's own residual always prefers N = 5.
+  By default each order is fitted on the window without its newest ``holdout_s`` and scored by
+  its error on those newest samples, a forward prediction like the one the leader makes; the
+  lowest order within ``selection_tolerance`` of the best wins and is refitted on the whole
+  window. The Bayesian information criterion is the alternative. An order whose polynomial,
+  evaluated over the support the window saw, leaves the measured force range by more than that
+  range again (plus 0.5 N) is passed over: the fallback to a lower N before extrapolation
+  reaches the leader.
+* **Support.** The model carries the box of (u, u̇, ü) the window saw (always containing 0)
+  and the range of force it measured; the leader clamps the basis into the box and the force
+  into the range, so a degree-5 polynomial is never evaluated where it was not fitted.
+
+The rendering law of the leader, ``f_d = gate · clamp(M · X(t))`` with staleness fade and
+bounded rate of change, is ``ForceRenderer`` below; its pieces are pure functions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from shared.motion import MotionDefinition, anchored_basis
+
+MAX_ORDER = 5
+N_QUANTITIES = 3  # u, u̇, ü
+N_AXES = 3
+N_FEATURES = N_QUANTITIES * MAX_ORDER
+AXIS_NAMES = ("x", "y", "z")
+DEFAULT_FEATURE_SCALE = (1e-3, 1e-2, 1e-1)
+"""Scale of u [m], u̇ [m/s], ü [m/s²]: 1 mm, 10 mm/s, 100 mm/s², typical of a surgeon's hand."""
+PARAM_LIMIT = 1e9
+"""Largest |coefficient| (N per scaled feature) a model may carry; the wire rejects larger."""
+
+
+# --------------------------------------------------------------------------- features
+
+
+def augmented_state(scaled_basis: np.ndarray, order: int) -> np.ndarray:
+    """u*_N of eq. 15 from the scaled basis (…, 3) → (…, 3N), ordered u, u̇, ü, u², u̇², ü², …"""
+    s = np.asarray(scaled_basis, dtype=float)
+    return np.concatenate([s**k for k in range(1, order + 1)], axis=-1)
+
+
+def block_diagonal_m(params_per_axis: list[np.ndarray]) -> np.ndarray:
+    """M of eq. 16 (3 × 9N) from the three m_i of one common order N."""
+    widths = {len(p) for p in params_per_axis}
+    if len(widths) != 1:
+        raise ValueError("eq. 16 needs one common order N for the three axes")
+    width = widths.pop()
+    m = np.zeros((N_AXES, N_AXES * width))
+    for i, p in enumerate(params_per_axis):
+        m[i, i * width : (i + 1) * width] = p
+    return m
+
+
+# --------------------------------------------------------------------------- model
+
+
+@dataclass(frozen=True)
+class AxisModel:
+    """The identified impedance of one axis: m_i, its order and where it holds."""
+
+    order: int
+    params: np.ndarray
+    """3·order coefficients in newtons per scaled feature, ordered as ``augmented_state``."""
+    support_lo: np.ndarray
+    """Lowest u [m], u̇ [m/s], ü [m/s²] seen in the window (≤ 0)."""
+    support_hi: np.ndarray
+    """Highest u [m], u̇ [m/s], ü [m/s²] seen in the window (≥ 0)."""
+    force_lo_n: float
+    force_hi_n: float
+    fit_rmse_n: float
+
+    @staticmethod
+    def zero(order: int = 1) -> "AxisModel":
+        return AxisModel(order, np.zeros(3 * order), np.zeros(3), np.zeros(3), 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class ImpedanceModel:
+    """M with everything the leader needs to render it against its own motion."""
+
+    axes: tuple[AxisModel, AxisModel, AxisModel]
+    window_end_s: float = 0.0
+    window_s: float = 0.3
+    motion_def: MotionDefinition = MotionDefinition.CONTACT_ONSET
+    increment_s: float = 0.3
+    reference_pos_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    feature_scale: np.ndarray = field(default_factory=lambda: np.array(DEFAULT_FEATURE_SCALE))
+
+    @property
+    def orders(self) -> tuple[int, int, int]:
+        return tuple(a.order for a in self.axes)  # type: ignore[return-value]
+
+    @staticmethod
+    def zero(**kwargs) -> "ImpedanceModel":
+        return ImpedanceModel(axes=(AxisModel.zero(), AxisModel.zero(), AxisModel.zero()), **kwargs)
+
+
+def evaluate(model: ImpedanceModel, basis: np.ndarray) -> np.ndarray:
+    """clamp(M · X): the force [N] the model predicts for the basis (u, u̇, ü) × (x, y, z).
+
+    ``basis`` has shape (3 quantities, 3 axes) in SI units. Each quantity is clamped into the
+    window's support before the polynomial is evaluated, each axis force into the window's
+    measured force range. Zero basis gives exactly zero force (the model has no intercept).
+    """
+    basis = np.asarray(basis, dtype=float)
+    force = np.zeros(N_AXES)
+    scale = np.asarray(model.feature_scale, dtype=float)
+    for i, axis in enumerate(model.axes):
+        s = np.clip(basis[:, i], axis.support_lo, axis.support_hi) / scale
+        f = float(augmented_state(s, axis.order) @ axis.params)
+        force[i] = min(max(f, axis.force_lo_n), axis.force_hi_n)
+    return force
+
+
+def leader_basis(model: ImpedanceModel, kinematics: np.ndarray, increment_basis: np.ndarray) -> np.ndarray:
+    """The leader's (u, u̇, ü) for this model's motion definition.
+
+    ``kinematics`` is the device's (p, ṗ, p̈) now; ``increment_basis`` its (p, ṗ, p̈) now minus
+    ``increment_s`` ago. Both (3, 3).
+    """
+    if model.motion_def is MotionDefinition.INCREMENT:
+        return np.asarray(increment_basis, dtype=float)
+    return anchored_basis(kinematics, model.reference_pos_m)
+
+
+# --------------------------------------------------------------------------- identification
+
+
+class Selection(str, Enum):
+    HOLDOUT = "holdout"
+    BIC = "bic"
+
+
+@dataclass(frozen=True)
+class IdentifyConfig:
+    window_s: float = 0.3
+    orders: tuple[int, ...] = (1, 2, 3, 4, 5)
+    selection: Selection = Selection.HOLDOUT
+    holdout_s: float = 0.06
+    """Newest part of the window kept out of the fit to score each order (holdout selection)."""
+    selection_tolerance: float = 0.02
+    """The lowest order whose score is within this fraction of the best one wins."""
+    feature_scale: tuple[float, float, float] = DEFAULT_FEATURE_SCALE
+    jitter: float = 1e-12
+    """Shift of the equilibrated normal matrix's diagonal that makes its Cholesky factor exist."""
+    refinements: int = 3
+    """Refinement steps against the extended-precision statistics (see ``solve_all_orders``)."""
+    motion_floor: float = 1e-3
+    """A quantity whose window RMS is below this (scaled units: 1 µm, 10 µm/s, 0.1 mm/s²) is
+    treated as absent."""
+    contact_on_n: float = 0.3
+    """Force norm above which a contact begins (``contact_onset`` definition)."""
+    contact_off_n: float = 0.15
+    """Force norm below which the contact ends."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "selection", Selection(self.selection))
+        orders = tuple(sorted(set(int(n) for n in self.orders)))
+        if not orders or orders[0] < 1 or orders[-1] > MAX_ORDER:
+            raise ValueError(f"orders must lie in 1..{MAX_ORDER}, got {self.orders}")
+        object.__setattr__(self, "orders", orders)
+        if not (0 < self.window_s <= 60):
+            raise ValueError(f"window_s must be in (0, 60], got {self.window_s}")
+        if not (0 < self.holdout_s < self.window_s):
+            raise ValueError(f"holdout_s must be in (0, window_s), got {self.holdout_s}")
+        if any(not (s > 0 and math.isfinite(s)) for s in self.feature_scale):
+            raise ValueError(f"feature_scale must be positive, got {self.feature_scale}")
+        if not (0 <= self.contact_off_n <= self.contact_on_n):
+            raise ValueError("need 0 <= contact_off_n <= contact_on_n")
+
+
+ACCUMULATOR = np.longdouble
+"""Statistics are summed, and solutions refined, in extended precision: the order-5 normal
+equations square a feature condition number of ~1e5, too much for float64 alone."""
+
+
+class SufficientStats:
+    """Σφφᵀ, Σφf, Σf², n per axis for the N = 5 features; lower orders are leading blocks."""
+
+    def __init__(self) -> None:
+        self.gram = np.zeros((N_AXES, N_FEATURES, N_FEATURES), dtype=ACCUMULATOR)
+        self.cross = np.zeros((N_AXES, N_FEATURES), dtype=ACCUMULATOR)
+        self.ff = np.zeros(N_AXES, dtype=ACCUMULATOR)
+        self.n = 0
+
+    @staticmethod
+    def terms(phi: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One sample's contribution: phi (3, 15), f (3,)."""
+        phi = np.asarray(phi, dtype=ACCUMULATOR)
+        f = np.asarray(f, dtype=ACCUMULATOR)
+        return phi[:, :, None] * phi[:, None, :], phi * f[:, None], f * f
+
+    def add(self, terms: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        self.gram += terms[0]
+        self.cross += terms[1]
+        self.ff += terms[2]
+        self.n += 1
+
+    def remove(self, terms: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        self.gram -= terms[0]
+        self.cross -= terms[1]
+        self.ff -= terms[2]
+        self.n -= 1
+
+    @classmethod
+    def from_rows(cls, phi: np.ndarray, f: np.ndarray) -> "SufficientStats":
+        """From scratch: phi (n, 3, 15), f (n, 3)."""
+        out = cls()
+        if len(phi):
+            phi = np.asarray(phi, dtype=ACCUMULATOR)
+            f = np.asarray(f, dtype=ACCUMULATOR)
+            out.gram = np.einsum("nai,naj->aij", phi, phi)
+            out.cross = np.einsum("nai,na->ai", phi, f)
+            out.ff = np.einsum("na,na->a", f, f)
+        out.n = len(phi)
+        return out
+
+    def minus(self, other: "SufficientStats") -> "SufficientStats":
+        out = SufficientStats()
+        out.gram = self.gram - other.gram
+        out.cross = self.cross - other.cross
+        out.ff = self.ff - other.ff
+        out.n = self.n - other.n
+        return out
+
+
+_ORDER_MASK = np.arange(N_FEATURES)[None, :] < N_QUANTITIES * np.arange(1, MAX_ORDER + 1)[:, None]
+"""(5 orders, 15): which features the order-N model uses (the leading 3N)."""
+
+
+def solve_all_orders(stats: SufficientStats, config: IdentifyConfig) -> np.ndarray:
+    """Least-squares m for every axis and order at once: (3 axes, 5 orders, 15), zero-padded.
+
+    The normal equations are equilibrated to a unit diagonal and factored once per axis by
+    Cholesky with a tiny shift ``config.jitter``; the leading 3N×3N block of that factor is the
+    factor of the order-N problem, so one factorisation serves all five orders. Iterative
+    refinement against the extended-precision statistics then removes the shift's bias
+    wherever the problem is determined (iterated Tikhonov), and leaves directions the window
+    did not excite near zero. Always finite; exactly zero without excitation.
+    """
+    n = max(stats.n, 1)
+    gram = stats.gram.astype(float)
+    diag = np.einsum("aii->ai", gram)
+    # RMS of each base quantity (power 1) decides whether it was excited at all.
+    rms = np.sqrt(np.maximum(diag[:, :N_QUANTITIES], 0.0) / n)
+    excited = np.concatenate([rms >= config.motion_floor] * MAX_ORDER, axis=-1)
+    excited &= diag > 0
+    d = np.where(excited, 1.0 / np.sqrt(np.where(excited, diag, 1.0)), 0.0)
+    d_ld = d.astype(ACCUMULATOR)
+    a_ld = stats.gram * d_ld[:, :, None] * d_ld[:, None, :]
+    mask = _ORDER_MASK.T  # (15, 5 orders): systems are solved as columns, one per order
+    rhs_ld = (stats.cross * d_ld)[:, :, None] * mask
+    a = a_ld.astype(float)
+    # Features left out get an identity row: decoupled, right-hand side zero, solution zero.
+    a[~excited] = 0.0
+    a.swapaxes(-1, -2)[~excited] = 0.0
+    idx = np.arange(N_FEATURES)
+    a[:, idx, idx] = np.where(excited, a[:, idx, idx], 1.0)
+    linv = _shifted_cholesky_inverse(a, config.jitter)
+
+    linv_t = np.swapaxes(linv, -1, -2)
+
+    def approx_solve(r: np.ndarray) -> np.ndarray:
+        # L⁻¹ is lower triangular: its leading block is the inverse of the leading block of L.
+        return (linv_t @ ((linv @ r) * mask)) * mask
+
+    y = approx_solve(rhs_ld.astype(float))  # (3 axes, 15, 5 orders)
+    for _ in range(config.refinements):
+        residual = (rhs_ld - a_ld @ y.astype(ACCUMULATOR)) * mask
+        y = y + approx_solve(residual.astype(float))
+    params = np.swapaxes(y, -1, -2) * d[:, None, :]
+    return np.where(np.isfinite(params), params, 0.0)
+
+
+def _shifted_cholesky_inverse(a: np.ndarray, jitter: float) -> np.ndarray:
+    """L⁻¹ with L Lᵀ = a + δI per axis; δ grows from ``jitter`` until a factor exists."""
+    eye = np.eye(a.shape[-1])
+    shift = jitter
+    while True:
+        try:
+            return np.linalg.inv(np.linalg.cholesky(a + shift * eye))
+        except np.linalg.LinAlgError:
+            if shift >= 1.0:
+                return np.zeros_like(a)
+            shift *= 1e3
+
+
+def residual_sse(stats: SufficientStats, params: np.ndarray) -> np.ndarray:
+    """Σ(f - m·φ)² over the samples of ``stats`` for params (3, 5, 15) → (3, 5), ≥ 0."""
+    p = np.asarray(params, dtype=ACCUMULATOR)
+    quad = np.einsum("aoi,aij,aoj->ao", p, stats.gram, p)
+    lin = np.einsum("aoi,ai->ao", p, stats.cross)
+    return np.maximum(stats.ff[:, None] - 2.0 * lin + quad, 0.0).astype(float)
+
+
+def polynomial_ranges(params: np.ndarray, lo: np.ndarray, hi: np.ndarray, points: int = 17) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of every axis' and order's separable polynomial over its support box.
+
+    params (3 axes, 5 orders, 15) zero-padded; lo, hi (3 axes, 3 quantities) in scaled units.
+    The model is a sum of one univariate polynomial per quantity, so its range over the box lies
+    within the sum of the per-quantity ranges, each sampled on a grid including the ends.
+    Returns (low, high), each (3 axes, 5 orders).
+    """
+    grid = np.linspace(0.0, 1.0, points)
+    s = lo[:, :, None] + grid[None, None, :] * (hi - lo)[:, :, None]  # (axes, q, g)
+    powers = s[..., None] ** np.arange(1, MAX_ORDER + 1)  # (axes, q, g, k)
+    coeffs = params.reshape(N_AXES, MAX_ORDER, MAX_ORDER, N_QUANTITIES)  # (axes, o, k, q)
+    values = np.einsum("aokq,aqgk->aoqg", coeffs, powers)
+    return values.min(axis=-1).sum(axis=-1), values.max(axis=-1).sum(axis=-1)
+
+
+class _Ring:
+    """Samples of the window in arrival order, in growable ring arrays (no per-sample objects)."""
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self.t = np.zeros(capacity)
+        self.motion = np.zeros((capacity, N_QUANTITIES, N_AXES))
+        self.force = np.zeros((capacity, N_AXES))
+        self.phi = np.zeros((capacity, N_AXES, N_FEATURES))
+        self.start = 0
+        self.count = 0
+
+    def _grow(self) -> None:
+        order = self.indices()
+        for name in ("t", "motion", "force", "phi"):
+            old = getattr(self, name)
+            new = np.zeros((2 * len(old),) + old.shape[1:])
+            new[: self.count] = old[order]
+            setattr(self, name, new)
+        self.start = 0
+
+    def push(self, t_s: float, motion: np.ndarray, force_n: np.ndarray, phi: np.ndarray) -> None:
+        if self.count == len(self.t):
+            self._grow()
+        i = (self.start + self.count) % len(self.t)
+        self.t[i], self.motion[i], self.force[i], self.phi[i] = t_s, motion, force_n, phi
+        self.count += 1
+
+    def index(self, k: int) -> int:
+        """Storage index of the k-th oldest sample."""
+        return (self.start + k) % len(self.t)
+
+    def pop_oldest(self) -> int:
+        i = self.start
+        self.start = (self.start + 1) % len(self.t)
+        self.count -= 1
+        return i
+
+    def indices(self, first: int = 0) -> np.ndarray:
+        return (self.start + np.arange(first, self.count)) % len(self.t)
+
+
+class Identifier:
+    """Rolling-window NIMA identification for N = 1…5 with O(p²) updates.
+
+    Feed every (motion, force) pair with ``add``; call ``identify`` whenever a model is wanted
+    (e.g. at 100 Hz). ``motion`` is the follower's ``MotionTracker.unanchored_basis()``: the
+    increment basis for ``increment``, the kinematics (p, ṗ, p̈) for ``contact_onset``, which
+    the identifier anchors at the contact it detects from the force.
+    """
+
+    def __init__(
+        self,
+        config: IdentifyConfig | None = None,
+        motion_def: MotionDefinition = MotionDefinition.CONTACT_ONSET,
+        increment_s: float = 0.3,
+    ) -> None:
+        self.config = config or IdentifyConfig()
+        self.motion_def = MotionDefinition(motion_def)
+        self.increment_s = increment_s
+        self._scale = np.asarray(self.config.feature_scale, dtype=float)
+        self._ring = _Ring()
+        self._holdout_first = 0  # position (from the oldest) of the first held-out sample
+        self._stats = SufficientStats()
+        self._hold_stats = SufficientStats()
+        self._reference = np.zeros(3)
+        self._in_contact = False
+        self._have_reference = False
+        self._removed_since_rebuild = 0
+        self._t_last: float | None = None
+
+    # -- state
+
+    @property
+    def reference_pos_m(self) -> np.ndarray:
+        return self._reference.copy()
+
+    @property
+    def in_contact(self) -> bool:
+        return self._in_contact
+
+    @property
+    def stats(self) -> SufficientStats:
+        return self._stats
+
+    @property
+    def holdout_stats(self) -> SufficientStats:
+        return self._hold_stats
+
+    def window_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t, phi, f) of the samples in the window, oldest first, for checks and plots."""
+        idx = self._ring.indices()
+        return self._ring.t[idx], self._ring.phi[idx], self._ring.force[idx]
+
+    # -- updates
+
+    def _features(self, motion: np.ndarray) -> np.ndarray:
+        """(…, 3 q, 3 axes) motion → (…, 3 axes, 15) scaled features."""
+        basis = self._basis(motion) / self._scale[:, None]
+        return augmented_state(np.swapaxes(basis, -1, -2), MAX_ORDER)
+
+    def _basis(self, motion: np.ndarray) -> np.ndarray:
+        if self.motion_def is MotionDefinition.CONTACT_ONSET:
+            return anchored_basis(motion, self._reference)
+        return motion
+
+    def add(self, t_s: float, motion: np.ndarray, force_n: np.ndarray) -> None:
+        """Add the newest sample and drop those older than the window (and the holdout)."""
+        motion = np.array(motion, dtype=float).reshape(N_QUANTITIES, N_AXES)
+        force_n = np.array(force_n, dtype=float).reshape(N_AXES)
+        if not (np.all(np.isfinite(motion)) and np.all(np.isfinite(force_n)) and math.isfinite(t_s)):
+            raise ValueError("identification sample must be finite")
+        if self._t_last is not None and t_s < self._t_last:
+            raise ValueError(f"time went backwards: {t_s} < {self._t_last}")
+        self._t_last = t_s
+        anchor_moved = self.motion_def is MotionDefinition.CONTACT_ONSET and self._update_contact(motion, force_n)
+        phi = self._features(motion)
+        self._ring.push(t_s, motion, force_n, phi)
+        if not anchor_moved:
+            terms = SufficientStats.terms(phi, force_n)
+            self._stats.add(terms)
+            self._hold_stats.add(terms)
+        self._trim(t_s, down_date=not anchor_moved)
+        if anchor_moved or self._removed_since_rebuild >= max(self._ring.count, 1):
+            self._rebuild()
+
+    def _trim(self, t_s: float, down_date: bool) -> None:
+        ring = self._ring
+        while ring.count and ring.t[ring.start] <= t_s - self.config.window_s:
+            i = ring.pop_oldest()
+            self._holdout_first -= 1
+            terms = SufficientStats.terms(ring.phi[i], ring.force[i]) if down_date else None
+            if terms is not None:
+                self._stats.remove(terms)
+                self._removed_since_rebuild += 1
+            if self._holdout_first < 0:  # the window is shorter than the holdout: both shrink
+                self._holdout_first = 0
+                if terms is not None:
+                    self._hold_stats.remove(terms)
+        while self._holdout_first < ring.count and ring.t[ring.index(self._holdout_first)] <= t_s - self.config.holdout_s:
+            i = ring.index(self._holdout_first)
+            self._holdout_first += 1
+            if down_date:
+                self._hold_stats.remove(SufficientStats.terms(ring.phi[i], ring.force[i]))
+
+    def _update_contact(self, motion: np.ndarray, force_n: np.ndarray) -> bool:
+        """Hysteresis contact detector; True when the anchor moved (statistics to rebuild)."""
+        magnitude = float(np.linalg.norm(force_n))
+        if not self._have_reference:
+            self._reference = motion[0].copy()
+            self._have_reference = True
+            return True
+        if not self._in_contact and magnitude >= self.config.contact_on_n:
+            self._in_contact = True
+            self._reference = motion[0].copy()
+            return True
+        if self._in_contact and magnitude < self.config.contact_off_n:
+            self._in_contact = False
+        return False
+
+    def _rebuild(self) -> None:
+        """Recompute features and statistics of every stored sample from scratch."""
+        ring = self._ring
+        idx = ring.indices()
+        ring.phi[idx] = self._features(ring.motion[idx])
+        self._stats = SufficientStats.from_rows(ring.phi[idx], ring.force[idx])
+        hold = ring.indices(self._holdout_first)
+        self._hold_stats = SufficientStats.from_rows(ring.phi[hold], ring.force[hold])
+        self._removed_since_rebuild = 0
+
+    # -- the model
+
+    def support(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per axis: basis lo/hi (3 axes, 3 quantities) SI, always containing 0; force lo/hi."""
+        if not self._ring.count:
+            z = np.zeros((N_AXES, N_QUANTITIES))
+            return z, z.copy(), np.zeros(N_AXES), np.zeros(N_AXES)
+        idx = self._ring.indices()
+        basis = self._basis(self._ring.motion[idx])  # (n, 3 q, 3 axes)
+        forces = self._ring.force[idx]
+        lo = np.minimum(basis.min(axis=0), 0.0).T
+        hi = np.maximum(basis.max(axis=0), 0.0).T
+        return lo, hi, np.minimum(forces.min(axis=0), 0.0), np.maximum(forces.max(axis=0), 0.0)
+
+    def identify(self) -> tuple[ImpedanceModel, dict]:
+        """The model of the current window and the per-order scores behind its choice.
+
+        Returns (model, info) with info = {"scores": (3, 5) selection score per axis and order
+        (inf where not eligible), "rmse_n": (3, 5) window fit RMSE}.
+        """
+        cfg = self.config
+        n = self._stats.n
+        full = solve_all_orders(self._stats, cfg)
+        sse_full = residual_sse(self._stats, full)
+        rmse = np.sqrt(sse_full / max(n, 1))
+        if cfg.selection is Selection.HOLDOUT:
+            train = self._stats.minus(self._hold_stats)
+            scores = residual_sse(self._hold_stats, solve_all_orders(train, cfg))
+        else:
+            k = N_QUANTITIES * np.arange(1, MAX_ORDER + 1)
+            scores = max(n, 1) * np.log(sse_full / max(n, 1) + 1e-300) + k[None, :] * math.log(max(n, 2))
+        lo, hi, f_lo, f_hi = self.support()
+        r_lo, r_hi = polynomial_ranges(full, lo / self._scale, hi / self._scale)
+        margin = (f_hi - f_lo + 0.5)[:, None]
+        eligible = (r_lo >= f_lo[:, None] - margin) & (r_hi <= f_hi[:, None] + margin)
+        eligible &= np.all(np.abs(full) <= PARAM_LIMIT, axis=-1)
+        in_config = np.zeros(MAX_ORDER, dtype=bool)
+        in_config[np.asarray(cfg.orders) - 1] = True
+        eligible &= in_config
+        eligible[:, cfg.orders[0] - 1] = True  # the lowest configured order is the last resort
+        scores = np.where(eligible, scores, np.inf)
+        axes = []
+        for i in range(N_AXES):
+            order = self._choose(scores[i])
+            params = full[i, order - 1, : N_QUANTITIES * order]
+            if not np.all(np.abs(params) <= PARAM_LIMIT):
+                params = np.zeros_like(params)
+            axes.append(AxisModel(order, params.copy(), lo[i], hi[i], float(f_lo[i]), float(f_hi[i]), float(rmse[i, order - 1])))
+        model = ImpedanceModel(
+            axes=tuple(axes),  # type: ignore[arg-type]
+            window_end_s=self._t_last if self._t_last is not None else 0.0,
+            window_s=cfg.window_s,
+            motion_def=self.motion_def,
+            increment_s=self.increment_s,
+            reference_pos_m=self._reference.copy(),
+            feature_scale=self._scale.copy(),
+        )
+        return model, {"scores": scores, "rmse_n": rmse}
+
+    def _choose(self, scores: np.ndarray) -> int:
+        finite = [(scores[o - 1], o) for o in self.config.orders if np.isfinite(scores[o - 1])]
+        if not finite:
+            return self.config.orders[0]
+        best = min(s for s, _ in finite)
+        if self.config.selection is Selection.BIC:
+            return min(o for s, o in finite if s == best)
+        bound = best * (1.0 + self.config.selection_tolerance) + 1e-12
+        return min(o for s, o in finite if s <= bound)
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+class Gate(str, Enum):
+    VELOCITY = "velocity"
+    PRESENCE = "presence"
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    max_force_n: float = 8.0
+    """Omega.7 peak force is 12 N; 8 N leaves margin for continuous use."""
+    max_rise_n_s: float = 200.0
+    """Largest rate at which the rendered force may grow [N/s]."""
+    max_fall_n_s: float = 8000.0
+    """Largest rate at which it may shrink [N/s]: the full 8 N within one 1 kHz tick, so a
+    released handle is not pushed on."""
+    stale_s: float = 0.1
+    """Parameters older than this (since receipt) start to fade out."""
+    fade_s: float = 0.05
+    """Duration of the fade from full force to zero once parameters are stale."""
+    gate: Gate = Gate.PRESENCE
+    velocity_gate_on_m_s: float = 1e-3
+    """Thesis §3.4: no force below 1 mm/s hand velocity."""
+    velocity_gate_full_m_s: float = 2e-3
+    """Speed at which the smooth velocity gate reaches one."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "gate", Gate(self.gate))
+        positive = ("max_force_n", "max_rise_n_s", "max_fall_n_s", "stale_s", "fade_s")
+        for name in positive:
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be > 0, got {value}")
+        if not (0 <= self.velocity_gate_on_m_s < self.velocity_gate_full_m_s):
+            raise ValueError("need 0 <= velocity_gate_on_m_s < velocity_gate_full_m_s")
+
+
+def smoothstep(x: float) -> float:
+    """C¹ ramp: 0 for x ≤ 0, 1 for x ≥ 1, 3x² − 2x³ between."""
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def velocity_gate(speed_m_s: float, on_m_s: float, full_m_s: float) -> float:
+    """The thesis' no-force-below-1 mm/s rule without a step at the threshold."""
+    return smoothstep((speed_m_s - on_m_s) / (full_m_s - on_m_s))
+
+
+def staleness_fade(age_s: float, stale_s: float, fade_s: float) -> float:
+    """1 while parameters are fresh, smoothly to 0 over ``fade_s`` once older than ``stale_s``."""
+    if not math.isfinite(age_s):
+        return 0.0
+    return 1.0 - smoothstep((age_s - stale_s) / fade_s)
+
+
+def limit_norm(force_n: np.ndarray, max_force_n: float) -> np.ndarray:
+    """Scale the force down (direction kept) so that |f| ≤ max_force_n; non-finite → zero."""
+    force_n = np.asarray(force_n, dtype=float)
+    if not np.all(np.isfinite(force_n)):
+        return np.zeros_like(force_n)
+    norm = float(np.linalg.norm(force_n))
+    return force_n * (max_force_n / norm) if norm > max_force_n else force_n
+
+
+def limit_rate(previous_n: np.ndarray, target_n: np.ndarray, dt_s: float, rise_n_s: float, fall_n_s: float) -> np.ndarray:
+    """Move from previous toward target by at most rate·dt; shrinking may use the faster rate."""
+    step = target_n - previous_n
+    rate = fall_n_s if np.linalg.norm(target_n) < np.linalg.norm(previous_n) else rise_n_s
+    max_step = rate * max(dt_s, 0.0)
+    size = float(np.linalg.norm(step))
+    return target_n if size <= max_step else previous_n + step * (max_step / size)
+
+
+class ForceRenderer:
+    """The leader's rendering law: f_d = rate_limit(gate · fade · clamp(M · X(t))).
+
+    Call ``step`` once per haptic tick. The result is finite, |f| ≤ ``max_force_n``, and
+    changes by at most ``max_rise_n_s`` (growing) / ``max_fall_n_s`` (shrinking) per second.
+    """
+
+    def __init__(self, config: RenderConfig | None = None) -> None:
+        self.config = config or RenderConfig()
+        self._force = np.zeros(N_AXES)
+        self._t: float | None = None
+
+    @property
+    def force_n(self) -> np.ndarray:
+        return self._force.copy()
+
+    def gate_value(self, speed_m_s: float, held: bool) -> float:
+        cfg = self.config
+        if cfg.gate is Gate.VELOCITY:
+            return velocity_gate(speed_m_s, cfg.velocity_gate_on_m_s, cfg.velocity_gate_full_m_s)
+        return 1.0 if held else 0.0
+
+    def target(self, model: ImpedanceModel | None, model_age_s: float, basis: np.ndarray, speed_m_s: float, held: bool) -> np.ndarray:
+        """The force this tick aims at, before rate limiting."""
+        if model is None:
+            return np.zeros(N_AXES)
+        cfg = self.config
+        weight = self.gate_value(speed_m_s, held) * staleness_fade(model_age_s, cfg.stale_s, cfg.fade_s)
+        if weight <= 0.0:
+            return np.zeros(N_AXES)
+        return limit_norm(weight * evaluate(model, basis), cfg.max_force_n)
+
+    def step(self, t_s: float, model: ImpedanceModel | None, model_age_s: float, basis: np.ndarray, speed_m_s: float, held: bool = True) -> np.ndarray:
+        cfg = self.config
+        dt = 0.0 if self._t is None else max(t_s - self._t, 0.0)
+        self._t = t_s
+        target = self.target(model, model_age_s, basis, speed_m_s, held)
+        self._force = limit_norm(limit_rate(self._force, target, dt, cfg.max_rise_n_s, cfg.max_fall_n_s), cfg.max_force_n)
+        return self._force.copy()
+
+    def reset(self) -> None:
+        """Zero the output at once (mode change, estop)."""
+        self._force = np.zeros(N_AXES)
+
+
+@dataclass(frozen=True)
+class ReleaseConfig:
+    handle_mass_kg: float = 0.3
+    """Moving mass of the handle alone (Omega.7-class devices: a few hundred grams)."""
+    free_fraction: float = 0.5
+    """Released when the acceleration along the force reaches this share of f/m."""
+    min_force_n: float = 0.3
+    """Below this rendered force free motion is too small to tell from the hand."""
+    confirm_s: float = 0.01
+    still_m_s: float = 1e-3
+    rearm_still_s: float = 0.2
+
+
+class ReleaseDetector:
+    """Infers that the hand let go from the handle moving freely under the rendered force.
+
+    A held handle is slowed by the hand's mass and grip stiffness; a released one accelerates
+    along the force at about f/m_handle. Once released the gate stays closed until the handle
+    has been still for ``rearm_still_s`` and the hand moves it again.
+    """
+
+    def __init__(self, config: ReleaseConfig | None = None) -> None:
+        self.config = config or ReleaseConfig()
+        self.held = True
+        self._free_since: float | None = None
+        self._still_since: float | None = None
+        self._rearmed = False
+
+    def update(self, t_s: float, force_n: np.ndarray, accel_m_s2: np.ndarray, speed_m_s: float) -> bool:
+        cfg = self.config
+        if self.held:
+            magnitude = float(np.linalg.norm(force_n))
+            free = False
+            if magnitude >= cfg.min_force_n:
+                along = float(np.dot(accel_m_s2, force_n)) / magnitude
+                free = along >= cfg.free_fraction * magnitude / cfg.handle_mass_kg
+            if free:
+                self._free_since = t_s if self._free_since is None else self._free_since
+                if t_s - self._free_since >= cfg.confirm_s:
+                    self.held, self._still_since, self._rearmed = False, None, False
+            else:
+                self._free_since = None
+            return self.held
+        if speed_m_s < cfg.still_m_s:
+            self._still_since = t_s if self._still_since is None else self._still_since
+            self._rearmed = self._rearmed or t_s - self._still_since >= cfg.rearm_still_s
+        else:
+            self._still_since = None
+            if self._rearmed:
+                self.held, self._free_since = True, None
+        return self.held
