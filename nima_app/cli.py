@@ -122,7 +122,7 @@ def summarize(rec, result, args: argparse.Namespace, reference_n: np.ndarray | N
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    from nima_app.recording_csv import RecordingError, read_recording, write_atomically, write_rendered
+    from nima_app.recording_csv import RecordingError, read_recording, rendered_writer, write_all_atomically
 
     try:
         rec = read_recording(args.input)
@@ -131,12 +131,13 @@ def cmd_identify(args: argparse.Namespace) -> int:
         print(f"nima identify: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     result = _run_with_progress(rec, config, "identify")
+    summary = summarize(rec, result, args)
+    summary["input"] = str(args.input)
+    jobs = [(args.output, rendered_writer(rec.t_s, result.force_n, result.orders))]
+    if args.json:
+        jobs.append((args.json, lambda h: json.dump(summary, h, indent=2)))
     try:
-        write_rendered(args.output, rec.t_s, result.force_n, result.orders)
-        summary = summarize(rec, result, args)
-        summary["input"] = str(args.input)
-        if args.json:
-            write_atomically(args.json, lambda h: json.dump(summary, h, indent=2))
+        write_all_atomically(jobs)  # both files or neither
     except OSError as exc:
         print(f"nima identify: error: cannot write output: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

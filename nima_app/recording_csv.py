@@ -37,7 +37,7 @@ class CsvRecording:
 def read_recording(path: str | Path) -> CsvRecording:
     path = Path(path)
     try:
-        handle = open(path, newline="", encoding="utf-8")
+        handle = open(path, newline="", encoding="utf-8-sig")  # -sig: a spreadsheet's BOM is not part of the first name
     except OSError as exc:
         raise RecordingError(f"{path}: cannot read: {exc.strerror or exc}") from None
     with handle:
@@ -96,26 +96,45 @@ def read_recording(path: str | Path) -> CsvRecording:
 
 def write_atomically(path: str | Path, write) -> None:
     """Write through a temporary file beside ``path`` and rename: no partial file is ever left."""
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    write_all_atomically([(path, write)])
+
+
+def write_all_atomically(jobs) -> None:
+    """Write each ``(path, write)`` through a temporary file beside its path, and rename them only
+    once every one has been written: a failure leaves no file created or changed (and no temporary)."""
+    temps: list[tuple[str, Path]] = []
     try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as handle:
-            write(handle)
-        os.replace(tmp, path)
+        for path, write in jobs:
+            path = Path(path)
+            directory = path.parent if str(path.parent) else Path(".")
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+            except OSError as exc:  # name the file asked for, not the temporary
+                raise OSError(exc.errno, exc.strerror, str(path)) from None
+            temps.append((tmp, path))
+            with os.fdopen(fd, "w", newline="", encoding="utf-8") as handle:
+                write(handle)
+        for tmp, path in temps:
+            os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        for tmp, _ in temps:
+            Path(tmp).unlink(missing_ok=True)
         raise
 
 
-def write_rendered(path: str | Path, t_s: np.ndarray, force_n: np.ndarray, orders: np.ndarray) -> None:
+def rendered_writer(t_s: np.ndarray, force_n: np.ndarray, orders: np.ndarray):
+    """The writer of the output of ``nima identify``, for ``write_atomically``."""
     def write(handle) -> None:
         w = csv.writer(handle)
         w.writerow(OUTPUT_COLUMNS)
         for t, f, o in zip(t_s, force_n, orders):
             w.writerow([repr(float(t)), *(f"{x:.6g}" for x in f), *(int(n) for n in o)])
 
-    write_atomically(path, write)
+    return write
+
+
+def write_rendered(path: str | Path, t_s: np.ndarray, force_n: np.ndarray, orders: np.ndarray) -> None:
+    write_atomically(path, rendered_writer(t_s, force_n, orders))
 
 
 def write_recording(path: str | Path, t_s, pos_m, force_n, held=None, phase=None, extra: dict[str, np.ndarray] | None = None) -> None:

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from enum import Enum
 
 import numpy as np
@@ -106,6 +107,18 @@ class AxisModel:
 
 
 @dataclass(frozen=True)
+class _PackedModel:
+    """Plain-float copies of a model for the haptic loop."""
+
+    horner: list[list[list[float]]]  # [axis][quantity] -> coefficients, highest power first
+    lo_list: list[list[float]]  # [axis][quantity] SI
+    hi_list: list[list[float]]
+    inv_scale_list: list[float]
+    force_lo_list: list[float]
+    force_hi_list: list[float]
+
+
+@dataclass(frozen=True)
 class ImpedanceModel:
     """M with everything the leader needs to render it against its own motion."""
 
@@ -121,6 +134,22 @@ class ImpedanceModel:
     def orders(self) -> tuple[int, int, int]:
         return tuple(a.order for a in self.axes)  # type: ignore[return-value]
 
+    @cached_property
+    def packed(self) -> "_PackedModel":
+        """The model as padded arrays, for evaluation inside the 1 kHz loop."""
+        horner = [
+            [[float(c) for c in np.asarray(a.params, dtype=float)[j::N_QUANTITIES][::-1]] for j in range(N_QUANTITIES)]
+            for a in self.axes
+        ]
+        return _PackedModel(
+            horner=horner,
+            lo_list=[[float(x) for x in a.support_lo] for a in self.axes],
+            hi_list=[[float(x) for x in a.support_hi] for a in self.axes],
+            inv_scale_list=[1.0 / float(x) for x in self.feature_scale],
+            force_lo_list=[float(a.force_lo_n) for a in self.axes],
+            force_hi_list=[float(a.force_hi_n) for a in self.axes],
+        )
+
     @staticmethod
     def zero(**kwargs) -> "ImpedanceModel":
         return ImpedanceModel(axes=(AxisModel.zero(), AxisModel.zero(), AxisModel.zero()), **kwargs)
@@ -133,14 +162,21 @@ def evaluate(model: ImpedanceModel, basis: np.ndarray) -> np.ndarray:
     window's support before the polynomial is evaluated, each axis force into the window's
     measured force range. Zero basis gives exactly zero force (the model has no intercept).
     """
-    basis = np.asarray(basis, dtype=float)
-    force = np.zeros(N_AXES)
-    scale = np.asarray(model.feature_scale, dtype=float)
-    for i, axis in enumerate(model.axes):
-        s = np.clip(basis[:, i], axis.support_lo, axis.support_hi) / scale
-        f = float(augmented_state(s, axis.order) @ axis.params)
-        force[i] = min(max(f, axis.force_lo_n), axis.force_hi_n)
-    return force
+    # Plain floats and Horner's rule: for 9 polynomials of degree ≤ 5 this is several times
+    # faster than numpy's per-call overhead, which matters inside the 1 kHz loop.
+    packed = model.packed
+    rows = np.asarray(basis, dtype=float).T.tolist()
+    out = [0.0, 0.0, 0.0]
+    for i in range(N_AXES):
+        total = 0.0
+        for j in range(N_QUANTITIES):
+            x = min(max(rows[i][j], packed.lo_list[i][j]), packed.hi_list[i][j]) * packed.inv_scale_list[j]
+            acc = 0.0
+            for c in packed.horner[i][j]:  # highest power first
+                acc = (acc + c) * x
+            total += acc
+        out[i] = min(max(total, packed.force_lo_list[i]), packed.force_hi_list[i])
+    return np.array(out)
 
 
 def leader_basis(model: ImpedanceModel, kinematics: np.ndarray, increment_basis: np.ndarray) -> np.ndarray:
@@ -340,6 +376,9 @@ def polynomial_ranges(params: np.ndarray, lo: np.ndarray, hi: np.ndarray, points
     return values.min(axis=-1).sum(axis=-1), values.max(axis=-1).sum(axis=-1)
 
 
+_TIME_TOL_S = 1e-9
+
+
 class _Ring:
     """Samples of the window in arrival order, in growable ring arrays (no per-sample objects)."""
 
@@ -467,7 +506,9 @@ class Identifier:
 
     def _trim(self, t_s: float, down_date: bool) -> None:
         ring = self._ring
-        while ring.count and ring.t[ring.start] <= t_s - self.config.window_s:
+        # The window is (t - window_s, t]; the tolerance keeps float rounding of sample times from
+        # letting one sample too many stay in.
+        while ring.count and ring.t[ring.start] <= t_s - self.config.window_s + _TIME_TOL_S:
             i = ring.pop_oldest()
             self._holdout_first -= 1
             terms = SufficientStats.terms(ring.phi[i], ring.force[i]) if down_date else None
@@ -478,7 +519,7 @@ class Identifier:
                 self._holdout_first = 0
                 if terms is not None:
                     self._hold_stats.remove(terms)
-        while self._holdout_first < ring.count and ring.t[ring.index(self._holdout_first)] <= t_s - self.config.holdout_s:
+        while self._holdout_first < ring.count and ring.t[ring.index(self._holdout_first)] <= t_s - self.config.holdout_s + _TIME_TOL_S:
             i = ring.index(self._holdout_first)
             self._holdout_first += 1
             if down_date:
@@ -638,18 +679,18 @@ def staleness_fade(age_s: float, stale_s: float, fade_s: float) -> float:
 def limit_norm(force_n: np.ndarray, max_force_n: float) -> np.ndarray:
     """Scale the force down (direction kept) so that |f| ≤ max_force_n; non-finite → zero."""
     force_n = np.asarray(force_n, dtype=float)
-    if not np.all(np.isfinite(force_n)):
+    norm = math.sqrt(float(np.dot(force_n, force_n)))
+    if not math.isfinite(norm):
         return np.zeros_like(force_n)
-    norm = float(np.linalg.norm(force_n))
     return force_n * (max_force_n / norm) if norm > max_force_n else force_n
 
 
 def limit_rate(previous_n: np.ndarray, target_n: np.ndarray, dt_s: float, rise_n_s: float, fall_n_s: float) -> np.ndarray:
     """Move from previous toward target by at most rate·dt; shrinking may use the faster rate."""
     step = target_n - previous_n
-    rate = fall_n_s if np.linalg.norm(target_n) < np.linalg.norm(previous_n) else rise_n_s
+    rate = fall_n_s if float(np.dot(target_n, target_n)) < float(np.dot(previous_n, previous_n)) else rise_n_s
     max_step = rate * max(dt_s, 0.0)
-    size = float(np.linalg.norm(step))
+    size = math.sqrt(float(np.dot(step, step)))
     return target_n if size <= max_step else previous_n + step * (max_step / size)
 
 

@@ -28,6 +28,7 @@ from typing import Any, ClassVar, TypeVar, overload
 import msgpack
 import numpy as np
 
+from shared import nima
 from shared.keys import ROLES
 
 SCHEMA_VERSION = 1
@@ -523,3 +524,42 @@ class SequenceFilter:
         """Forget the last ``seq``: call when the sender's liveliness token reappears, because a
         restarted sender counts from 0 again and would otherwise be dropped until it caught up."""
         self.last_seq = None
+
+
+# --- the identified model on the wire -----------------------------------------------------------
+
+
+def impedance_msg(model: nima.ImpedanceModel, seq: int, stamp_ns: int, window_end_ns: int) -> ImpedanceMsg:
+    """The wire form of an identified model (raises ProtocolError if it is not sendable)."""
+    return ImpedanceMsg(
+        seq=seq,
+        stamp_ns=stamp_ns,
+        window_end_ns=window_end_ns,
+        window_s=model.window_s,
+        motion_def=nima.MotionDefinition(model.motion_def).value,
+        increment_s=model.increment_s,
+        reference_pos_m=model.reference_pos_m,
+        feature_scale=model.feature_scale,
+        axes=tuple(
+            AxisModel(order=a.order, params=a.params, support_lo=a.support_lo, support_hi=a.support_hi,
+                      force_lo_n=a.force_lo_n, force_hi_n=a.force_hi_n, fit_rmse_n=a.fit_rmse_n)
+            for a in model.axes
+        ),
+    )
+
+
+def impedance_model(msg: ImpedanceMsg) -> nima.ImpedanceModel:
+    """The model a received ``ImpedanceMsg`` describes, ready for ``nima.ForceRenderer``."""
+    return nima.ImpedanceModel(
+        axes=tuple(
+            nima.AxisModel(a.order, np.array(a.params), np.array(a.support_lo), np.array(a.support_hi),
+                           a.force_lo_n, a.force_hi_n, a.fit_rmse_n)
+            for a in msg.axes
+        ),  # type: ignore[arg-type]
+        window_end_s=msg.window_end_ns * 1e-9,
+        window_s=msg.window_s,
+        motion_def=nima.MotionDefinition(msg.motion_def),
+        increment_s=msg.increment_s,
+        reference_pos_m=np.array(msg.reference_pos_m),
+        feature_scale=np.array(msg.feature_scale),
+    )
