@@ -210,7 +210,7 @@ class IdentifyConfig:
     feature_scale: tuple[float, float, float] = DEFAULT_FEATURE_SCALE
     jitter: float = 1e-12
     """Shift of the equilibrated normal matrix's diagonal that makes its Cholesky factor exist."""
-    refinements: int = 3
+    refinements: int = 2
     """Refinement steps against the extended-precision statistics (see ``solve_all_orders``)."""
     motion_floor: float = 1e-3
     """A quantity whose window RMS is below this (scaled units: 1 µm, 10 µm/s, 0.1 mm/s²) is
@@ -282,6 +282,16 @@ class SufficientStats:
         out.n = len(phi)
         return out
 
+    @classmethod
+    def stack(cls, parts: list["SufficientStats"]) -> "SufficientStats":
+        """Several statistics along a new leading dimension, to be solved in one batch."""
+        out = cls()
+        out.gram = np.stack([p.gram for p in parts])
+        out.cross = np.stack([p.cross for p in parts])
+        out.ff = np.stack([p.ff for p in parts])
+        out.n = np.array([p.n for p in parts])  # type: ignore[assignment]
+        return out
+
     def minus(self, other: "SufficientStats") -> "SufficientStats":
         out = SufficientStats()
         out.gram = self.gram - other.gram
@@ -296,7 +306,7 @@ _ORDER_MASK = np.arange(N_FEATURES)[None, :] < N_QUANTITIES * np.arange(1, MAX_O
 
 
 def solve_all_orders(stats: SufficientStats, config: IdentifyConfig) -> np.ndarray:
-    """Least-squares m for every axis and order at once: (3 axes, 5 orders, 15), zero-padded.
+    """Least-squares m for every axis and order at once: (…, 3 axes, 5 orders, 15), zero-padded.
 
     The normal equations are equilibrated to a unit diagonal and factored once per axis by
     Cholesky with a tiny shift ``config.jitter``; the leading 3N×3N block of that factor is the
@@ -304,38 +314,37 @@ def solve_all_orders(stats: SufficientStats, config: IdentifyConfig) -> np.ndarr
     refinement against the extended-precision statistics then removes the shift's bias
     wherever the problem is determined (iterated Tikhonov), and leaves directions the window
     did not excite near zero. Always finite; exactly zero without excitation.
+
+    ``stats`` may be stacked (``SufficientStats.stack``): leading dimensions are solved together.
     """
-    n = max(stats.n, 1)
+    n = np.maximum(np.asarray(stats.n, dtype=float), 1.0)
+    n = n.reshape(n.shape + (1, 1))  # per batch entry, broadcast over axes and quantities
     gram = stats.gram.astype(float)
-    diag = np.einsum("aii->ai", gram)
+    diag = np.einsum("...ii->...i", gram)
     # RMS of each base quantity (power 1) decides whether it was excited at all.
-    rms = np.sqrt(np.maximum(diag[:, :N_QUANTITIES], 0.0) / n)
-    excited = np.concatenate([rms >= config.motion_floor] * MAX_ORDER, axis=-1)
-    excited &= diag > 0
+    rms = np.sqrt(np.maximum(diag[..., :N_QUANTITIES], 0.0) / n)
+    excited = np.concatenate([rms >= config.motion_floor] * MAX_ORDER, axis=-1) & (diag > 0)
     d = np.where(excited, 1.0 / np.sqrt(np.where(excited, diag, 1.0)), 0.0)
     d_ld = d.astype(ACCUMULATOR)
-    a_ld = stats.gram * d_ld[:, :, None] * d_ld[:, None, :]
+    a_ld = stats.gram * d_ld[..., :, None] * d_ld[..., None, :]
     mask = _ORDER_MASK.T  # (15, 5 orders): systems are solved as columns, one per order
-    rhs_ld = (stats.cross * d_ld)[:, :, None] * mask
+    rhs_ld = (stats.cross * d_ld)[..., :, None] * mask
     a = a_ld.astype(float)
     # Features left out get an identity row: decoupled, right-hand side zero, solution zero.
-    a[~excited] = 0.0
-    a.swapaxes(-1, -2)[~excited] = 0.0
-    idx = np.arange(N_FEATURES)
-    a[:, idx, idx] = np.where(excited, a[:, idx, idx], 1.0)
+    keep = excited[..., :, None] & excited[..., None, :]
+    a = np.where(keep, a, 0.0) + np.where(excited, 0.0, 1.0)[..., None] * np.eye(N_FEATURES)
     linv = _shifted_cholesky_inverse(a, config.jitter)
-
     linv_t = np.swapaxes(linv, -1, -2)
 
     def approx_solve(r: np.ndarray) -> np.ndarray:
         # L⁻¹ is lower triangular: its leading block is the inverse of the leading block of L.
         return (linv_t @ ((linv @ r) * mask)) * mask
 
-    y = approx_solve(rhs_ld.astype(float))  # (3 axes, 15, 5 orders)
+    y = approx_solve(rhs_ld.astype(float))  # (…, 3 axes, 15, 5 orders)
     for _ in range(config.refinements):
         residual = (rhs_ld - a_ld @ y.astype(ACCUMULATOR)) * mask
         y = y + approx_solve(residual.astype(float))
-    params = np.swapaxes(y, -1, -2) * d[:, None, :]
+    params = np.swapaxes(y, -1, -2) * d[..., None, :]
     return np.where(np.isfinite(params), params, 0.0)
 
 
@@ -353,14 +362,17 @@ def _shifted_cholesky_inverse(a: np.ndarray, jitter: float) -> np.ndarray:
 
 
 def residual_sse(stats: SufficientStats, params: np.ndarray) -> np.ndarray:
-    """Σ(f - m·φ)² over the samples of ``stats`` for params (3, 5, 15) → (3, 5), ≥ 0."""
+    """Σ(f - m·φ)² over the samples of ``stats`` for params (…, 3, 5, 15) → (…, 3, 5), ≥ 0."""
     p = np.asarray(params, dtype=ACCUMULATOR)
-    quad = np.einsum("aoi,aij,aoj->ao", p, stats.gram, p)
-    lin = np.einsum("aoi,ai->ao", p, stats.cross)
-    return np.maximum(stats.ff[:, None] - 2.0 * lin + quad, 0.0).astype(float)
+    quad = np.sum((p @ stats.gram) * p, axis=-1)
+    lin = (p @ stats.cross[..., :, None])[..., 0]
+    return np.maximum(stats.ff[..., None] - 2.0 * lin + quad, 0.0).astype(float)
 
 
-def polynomial_ranges(params: np.ndarray, lo: np.ndarray, hi: np.ndarray, points: int = 17) -> tuple[np.ndarray, np.ndarray]:
+_GRIDS: dict[int, np.ndarray] = {}
+
+
+def polynomial_ranges(params: np.ndarray, lo: np.ndarray, hi: np.ndarray, points: int = 9) -> tuple[np.ndarray, np.ndarray]:
     """Bounds of every axis' and order's separable polynomial over its support box.
 
     params (3 axes, 5 orders, 15) zero-padded; lo, hi (3 axes, 3 quantities) in scaled units.
@@ -368,9 +380,11 @@ def polynomial_ranges(params: np.ndarray, lo: np.ndarray, hi: np.ndarray, points
     within the sum of the per-quantity ranges, each sampled on a grid including the ends.
     Returns (low, high), each (3 axes, 5 orders).
     """
-    grid = np.linspace(0.0, 1.0, points)
+    grid = _GRIDS.get(points)
+    if grid is None:
+        grid = _GRIDS.setdefault(points, np.linspace(0.0, 1.0, points))
     s = lo[:, :, None] + grid[None, None, :] * (hi - lo)[:, :, None]  # (axes, q, g)
-    powers = s[..., None] ** np.arange(1, MAX_ORDER + 1)  # (axes, q, g, k)
+    powers = np.cumprod(np.broadcast_to(s[..., None], s.shape + (MAX_ORDER,)), axis=-1)  # (axes, q, g, k)
     coeffs = params.reshape(N_AXES, MAX_ORDER, MAX_ORDER, N_QUANTITIES)  # (axes, o, k, q)
     values = np.einsum("aokq,aqgk->aoqg", coeffs, powers)
     return values.min(axis=-1).sum(axis=-1), values.max(axis=-1).sum(axis=-1)
@@ -380,44 +394,58 @@ _TIME_TOL_S = 1e-9
 
 
 class _Ring:
-    """Samples of the window in arrival order, in growable ring arrays (no per-sample objects)."""
+    """Samples of the window in arrival order, in growable ring arrays (no per-sample objects).
+
+    Every sample is stored twice, at i and i + capacity, so the window is always one contiguous
+    slice ``[start, start + count)`` and needs no gather.
+    """
 
     def __init__(self, capacity: int = 1024) -> None:
-        self.t = np.zeros(capacity)
-        self.motion = np.zeros((capacity, N_QUANTITIES, N_AXES))
-        self.force = np.zeros((capacity, N_AXES))
-        self.phi = np.zeros((capacity, N_AXES, N_FEATURES))
+        self.capacity = capacity
+        self.t = np.zeros(2 * capacity)
+        self.motion = np.zeros((2 * capacity, N_QUANTITIES, N_AXES))
+        self.force = np.zeros((2 * capacity, N_AXES))
+        self.phi = np.zeros((2 * capacity, N_AXES, N_FEATURES))
         self.start = 0
         self.count = 0
 
     def _grow(self) -> None:
-        order = self.indices()
-        for name in ("t", "motion", "force", "phi"):
-            old = getattr(self, name)
-            new = np.zeros((2 * len(old),) + old.shape[1:])
-            new[: self.count] = old[order]
-            setattr(self, name, new)
-        self.start = 0
+        live = self.window()
+        self.__init__(2 * self.capacity)  # type: ignore[misc]
+        for name, values in zip(("t", "motion", "force", "phi"), live):
+            arr = getattr(self, name)
+            arr[: len(values)] = values
+            arr[self.capacity : self.capacity + len(values)] = values
+        self.count = len(live[0])
 
     def push(self, t_s: float, motion: np.ndarray, force_n: np.ndarray, phi: np.ndarray) -> None:
-        if self.count == len(self.t):
+        if self.count == self.capacity:
             self._grow()
-        i = (self.start + self.count) % len(self.t)
-        self.t[i], self.motion[i], self.force[i], self.phi[i] = t_s, motion, force_n, phi
+        i = (self.start + self.count) % self.capacity
+        for j in (i, i + self.capacity):
+            self.t[j], self.motion[j], self.force[j], self.phi[j] = t_s, motion, force_n, phi
         self.count += 1
 
     def index(self, k: int) -> int:
         """Storage index of the k-th oldest sample."""
-        return (self.start + k) % len(self.t)
+        return self.start + k
 
     def pop_oldest(self) -> int:
         i = self.start
-        self.start = (self.start + 1) % len(self.t)
+        self.start = (self.start + 1) % self.capacity
         self.count -= 1
         return i
 
-    def indices(self, first: int = 0) -> np.ndarray:
-        return (self.start + np.arange(first, self.count)) % len(self.t)
+    def window(self, first: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Views (t, motion, force, phi) of the samples from the ``first``-oldest on."""
+        sl = slice(self.start + first, self.start + self.count)
+        return self.t[sl], self.motion[sl], self.force[sl], self.phi[sl]
+
+    def set_phi(self, phi: np.ndarray) -> None:
+        """Replace the features of every live sample (both copies)."""
+        idx = (self.start + np.arange(self.count)) % self.capacity
+        self.phi[idx] = phi
+        self.phi[idx + self.capacity] = phi
 
 
 class Identifier:
@@ -469,8 +497,8 @@ class Identifier:
 
     def window_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t, phi, f) of the samples in the window, oldest first, for checks and plots."""
-        idx = self._ring.indices()
-        return self._ring.t[idx], self._ring.phi[idx], self._ring.force[idx]
+        t, _, force, phi = self._ring.window()
+        return t.copy(), phi.copy(), force.copy()
 
     # -- updates
 
@@ -543,11 +571,11 @@ class Identifier:
     def _rebuild(self) -> None:
         """Recompute features and statistics of every stored sample from scratch."""
         ring = self._ring
-        idx = ring.indices()
-        ring.phi[idx] = self._features(ring.motion[idx])
-        self._stats = SufficientStats.from_rows(ring.phi[idx], ring.force[idx])
-        hold = ring.indices(self._holdout_first)
-        self._hold_stats = SufficientStats.from_rows(ring.phi[hold], ring.force[hold])
+        _, motion, force, _ = ring.window()
+        phi = self._features(motion)
+        ring.set_phi(phi)
+        self._stats = SufficientStats.from_rows(phi, force)
+        self._hold_stats = SufficientStats.from_rows(phi[self._holdout_first :], force[self._holdout_first :])
         self._removed_since_rebuild = 0
 
     # -- the model
@@ -557,12 +585,15 @@ class Identifier:
         if not self._ring.count:
             z = np.zeros((N_AXES, N_QUANTITIES))
             return z, z.copy(), np.zeros(N_AXES), np.zeros(N_AXES)
-        idx = self._ring.indices()
-        basis = self._basis(self._ring.motion[idx])  # (n, 3 q, 3 axes)
-        forces = self._ring.force[idx]
-        lo = np.minimum(basis.min(axis=0), 0.0).T
-        hi = np.maximum(basis.max(axis=0), 0.0).T
-        return lo, hi, np.minimum(forces.min(axis=0), 0.0), np.maximum(forces.max(axis=0), 0.0)
+        _, motion, forces, _ = self._ring.window()
+        flat = motion.reshape(len(motion), -1)
+        lo = flat.min(axis=0).reshape(N_QUANTITIES, N_AXES)
+        hi = flat.max(axis=0).reshape(N_QUANTITIES, N_AXES)
+        if self.motion_def is MotionDefinition.CONTACT_ONSET:  # u = p - anchor: shift the box
+            lo[0] -= self._reference
+            hi[0] -= self._reference
+        f_lo, f_hi = forces.min(axis=0), forces.max(axis=0)
+        return np.minimum(lo, 0.0).T, np.maximum(hi, 0.0).T, np.minimum(f_lo, 0.0), np.maximum(f_hi, 0.0)
 
     def identify(self) -> tuple[ImpedanceModel, dict]:
         """The model of the current window and the per-order scores behind its choice.
@@ -572,13 +603,16 @@ class Identifier:
         """
         cfg = self.config
         n = self._stats.n
-        full = solve_all_orders(self._stats, cfg)
+        if cfg.selection is Selection.HOLDOUT:
+            # The whole window (the model to send) and its training part (to score) in one batch.
+            both = SufficientStats.stack([self._stats, self._stats.minus(self._hold_stats)])
+            full, trained = solve_all_orders(both, cfg)
+            scores = residual_sse(self._hold_stats, trained)
+        else:
+            full = solve_all_orders(self._stats, cfg)
         sse_full = residual_sse(self._stats, full)
         rmse = np.sqrt(sse_full / max(n, 1))
-        if cfg.selection is Selection.HOLDOUT:
-            train = self._stats.minus(self._hold_stats)
-            scores = residual_sse(self._hold_stats, solve_all_orders(train, cfg))
-        else:
+        if cfg.selection is Selection.BIC:
             k = N_QUANTITIES * np.arange(1, MAX_ORDER + 1)
             scores = max(n, 1) * np.log(sse_full / max(n, 1) + 1e-300) + k[None, :] * math.log(max(n, 2))
         lo, hi, f_lo, f_hi = self.support()

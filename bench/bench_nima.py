@@ -1,0 +1,122 @@
+"""Cost of NIMA on this machine: identification updates and the rendering tick.
+
+    python bench/bench_nima.py [--updates 400] [--ticks 20000]
+
+1. One identification update for 3 axes × 5 orders — add the newest sample, drop the oldest,
+   solve every order on the training part and on the whole window, score on the held-out
+   part, choose — with the sliding sufficient statistics, against a naive per-update refit
+   that builds the window's features from scratch and solves each (axis, order) with
+   ``numpy.linalg.lstsq``, the same selection on top. Both run interleaved in the same process
+   on the same samples; the ratio is what to read, the microseconds are for this machine.
+2. One rendering tick of the leader (motion basis, model evaluation, gate, fade, limits),
+   against the 1 ms period of a 1 kHz haptic loop.
+
+Timings are printed, never asserted: these machines are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+from follower.world import synthesize
+from shared.motion import increment_basis, kinematics
+from shared.nima import MAX_ORDER, N_QUANTITIES, ForceRenderer, IdentifyConfig, Identifier, augmented_state, leader_basis
+
+
+def naive_identify(motion: np.ndarray, force: np.ndarray, reference: np.ndarray, config: IdentifyConfig, n_holdout: int) -> list[int]:
+    """Per-update refit from scratch: features of the whole window, lstsq per axis and order."""
+    basis = motion.copy()
+    basis[:, 0, :] -= reference
+    scaled = np.swapaxes(basis / np.asarray(config.feature_scale)[None, :, None], 1, 2)  # (n, axes, q)
+    phi = augmented_state(scaled, MAX_ORDER)
+    train, hold = slice(0, len(phi) - n_holdout), slice(len(phi) - n_holdout, len(phi))
+    chosen = []
+    for i in range(3):
+        scores = []
+        for order in config.orders:
+            k = N_QUANTITIES * order
+            m_train = np.linalg.lstsq(phi[train, i, :k], force[train, i], rcond=None)[0]
+            scores.append(float(np.sum((phi[hold, i, :k] @ m_train - force[hold, i]) ** 2)))
+            np.linalg.lstsq(phi[:, i, :k], force[:, i], rcond=None)  # the refit the model would send
+        best = min(scores)
+        chosen.append(next(o for o, s in zip(config.orders, scores) if s <= best * (1 + config.selection_tolerance) + 1e-12))
+    return chosen
+
+
+def bench_identification(updates: int, blocks: int = 5) -> None:
+    rec = synthesize(seed=0)
+    kin = kinematics(rec.t_s, rec.pos_m, 30.0)
+    config = IdentifyConfig()
+    start = int(np.searchsorted(rec.t_s, 3.0))  # inside the contact phase
+    idf = Identifier(config)
+    for k in range(start - int(0.4 * 2000), start):
+        idf.add(rec.t_s[k], kin[k], rec.force_n[k])
+    n_window = int(round(config.window_s * 2000))
+    n_holdout = int(round(config.holdout_s * 2000))
+    sliding_us: list[float] = []
+    naive_us: list[float] = []
+    add_us: list[float] = []
+    k = start
+    per_block = max(updates // blocks, 1)
+    for _ in range(blocks):
+        for _ in range(per_block):
+            t0 = time.perf_counter_ns()
+            idf.add(rec.t_s[k], kin[k], rec.force_n[k])
+            t1 = time.perf_counter_ns()
+            idf.identify()
+            t2 = time.perf_counter_ns()
+            add_us.append((t1 - t0) / 1e3)
+            sliding_us.append((t2 - t0) / 1e3)
+            k += 1
+        for j in range(per_block):
+            kk = k - per_block + j
+            window = slice(kk - n_window + 1, kk + 1)
+            t0 = time.perf_counter_ns()
+            naive_identify(kin[window], rec.force_n[window], idf.reference_pos_m, config, n_holdout)
+            naive_us.append((time.perf_counter_ns() - t0) / 1e3)
+    s, n, a = statistics.median(sliding_us), statistics.median(naive_us), statistics.median(add_us)
+    print(f"identification update, 3 axes x 5 orders, {n_window}-sample window ({len(sliding_us)} updates each, interleaved):")
+    print(f"  sliding statistics   median {s:9.1f} us   (of which add newest/drop oldest: {a:.1f} us)")
+    print(f"  naive refit (lstsq)  median {n:9.1f} us")
+    print(f"  ratio naive/sliding  {n / s:9.1f} x")
+    print(f"  statistics update alone vs naive refit: {n / a:.0f} x")
+
+
+def bench_render(ticks: int) -> None:
+    rec = synthesize(seed=0)
+    kin = kinematics(rec.t_s, rec.pos_m, 30.0)
+    inc = increment_basis(rec.t_s, kin, 0.3)
+    idf = Identifier()
+    stop = int(np.searchsorted(rec.t_s, 3.5))
+    for k in range(stop - 1000, stop):
+        idf.add(rec.t_s[k], kin[k], rec.force_n[k])
+    model, _ = idf.identify()
+    renderer = ForceRenderer()
+    samples: list[float] = []
+    for j in range(ticks):
+        k = stop + (j % 2000)
+        t0 = time.perf_counter_ns()
+        basis = leader_basis(model, kin[k], inc[k])
+        renderer.step(j * 1e-3, model, 0.01, basis, float(np.linalg.norm(kin[k, 1])), True)
+        samples.append((time.perf_counter_ns() - t0) / 1e3)
+    samples.sort()
+    med, p99 = samples[len(samples) // 2], samples[int(0.99 * len(samples))]
+    print(f"rendering tick (orders {model.orders}, {ticks} ticks):")
+    print(f"  median {med:.1f} us, p99 {p99:.1f} us; share of a 1 kHz period: median {med / 1000:.1%}, p99 {p99 / 1000:.1%}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--updates", type=int, default=400, help="identification updates per method")
+    parser.add_argument("--ticks", type=int, default=20000, help="rendering ticks")
+    args = parser.parse_args(argv)
+    bench_identification(args.updates)
+    bench_render(args.ticks)
+
+
+if __name__ == "__main__":
+    main()
