@@ -68,11 +68,12 @@ def run_demo(out_dir: Path, seed: int = 0, delay_s: float = 0.0) -> int:
 def _print_table(summaries: dict, noise_floor: float) -> None:
     cols = list(PHASES) + ["all"]
     print(f"MAE of |rendered - measured| [N] per phase (sensor noise alone: {noise_floor:.3f} N)")
-    print(f"{'variant':20s}" + "".join(f"{c:>10s}" for c in cols) + f"{'N>1':>7s}{'kick N':>8s}")
+    print(f"{'variant':20s}" + "".join(f"{c:>10s}" for c in cols) + f"{'N>1':>7s}{'release':>10s}")
     for name, s in summaries.items():
         kick = s.get("kickback") or {}
         print(f"{name:20s}" + "".join(f"{s['phases'][c]['mae_n']:10.3f}" for c in cols)
-              + f"{s['nonlinear_fraction']:7.0%}{kick.get('peak_after_release_n', 0.0):8.3f}")
+              + f"{s['nonlinear_fraction']:7.0%}{1e3 * kick.get('time_to_below_0_05_n_s', 0.0):8.1f}ms")
+    print("release: time from letting go of the handle until the rendered force stays below 0.05 N")
 
 
 def _plot(sim, rendered: dict, path: Path) -> None:
