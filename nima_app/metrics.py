@@ -35,19 +35,29 @@ def phase_stats(rendered_n: np.ndarray, reference_n: np.ndarray, phase: np.ndarr
 
 def kickback(t_s: np.ndarray, rendered_n: np.ndarray, held: np.ndarray) -> dict[str, float] | None:
     """After each release (held 1 → 0): the peak rendered force and the time until it stays
-    below ``KICKBACK_LEVEL_N``. Worst over releases; None when the hand never lets go."""
+    below ``KICKBACK_LEVEL_N``, worst over releases; None when the hand never lets go.
+
+    A force that has not settled by the next grasp (or the end of the recording) counts the
+    whole released interval, and ``settled`` is False.
+    """
     held = np.asarray(held, dtype=bool)
     releases = np.flatnonzero(held[:-1] & ~held[1:]) + 1
     if releases.size == 0:
         return None
     magnitude = np.linalg.norm(rendered_n, axis=1)
-    peak, settle = 0.0, 0.0
+    peak, settle, settled = 0.0, 0.0, True
     for start in releases:
         regrab = np.flatnonzero(held[start:])
         stop = start + (regrab[0] if regrab.size else len(held) - start)
         seg = magnitude[start:stop]
         peak = max(peak, float(seg.max()))
         above = np.flatnonzero(seg >= KICKBACK_LEVEL_N)
-        settle_s = float(t_s[start + above[-1] + 1] - t_s[start]) if above.size and start + above[-1] + 1 < len(t_s) else (0.0 if not above.size else float("inf"))
-        settle = max(settle, settle_s)
-    return {"releases": int(releases.size), "peak_after_release_n": peak, "time_to_below_0_05_n_s": settle}
+        if above.size == 0:
+            continue
+        last = start + above[-1]
+        if last + 1 < stop:
+            settle = max(settle, float(t_s[last + 1] - t_s[start]))
+        else:
+            settled = False
+            settle = max(settle, float(t_s[stop - 1] - t_s[start]))
+    return {"releases": int(releases.size), "peak_after_release_n": peak, "time_to_below_0_05_n_s": settle, "settled": settled}

@@ -99,6 +99,12 @@ def write_atomically(path: str | Path, write) -> None:
     write_all_atomically([(path, write)])
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def write_all_atomically(jobs) -> None:
     """Write each ``(path, write)`` through a temporary file beside its path, and rename them only
     once every one has been written: a failure leaves no file created or changed (and no temporary)."""
@@ -112,6 +118,7 @@ def write_all_atomically(jobs) -> None:
             except OSError as exc:  # name the file asked for, not the temporary
                 raise OSError(exc.errno, exc.strerror, str(path)) from None
             temps.append((tmp, path))
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a plain open would honour umask
             with os.fdopen(fd, "w", newline="", encoding="utf-8") as handle:
                 write(handle)
         for tmp, path in temps:

@@ -237,3 +237,17 @@ def test_write_all_atomically_is_all_or_nothing(tmp_path: Path) -> None:
     write_all_atomically([(a, lambda h: h.write("new a")), (b, lambda h: h.write("new b"))])
     assert (a.read_text(), b.read_text()) == ("new a", "new b")
     assert sorted(os.listdir(tmp_path)) == ["a.txt", "b.txt"]
+
+
+def test_written_files_honour_the_umask(tmp_path) -> None:
+    import os
+    import stat
+
+    from nima_app.recording_csv import write_atomically
+
+    old = os.umask(0o022)
+    try:
+        write_atomically(tmp_path / "a.txt", lambda h: h.write("x"))
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "a.txt").stat().st_mode) == 0o644
