@@ -53,9 +53,11 @@ def run_demo(out_dir: Path, seed: int = 0, delay_s: float = 0.0) -> int:
         rendered[name] = result
         write_rendered(out_dir / f"{name}.csv", sim.t_s, result.force_n, result.orders)
     noise_floor = float(np.mean(np.linalg.norm(sim.force_n - sim.true_force_n, axis=1)))
-    report = {"seed": seed, "delay_s": delay_s, "noise_floor_mae_n": noise_floor, "variants": summaries}
+    releases = release_study(sim)
+    report = {"seed": seed, "delay_s": delay_s, "noise_floor_mae_n": noise_floor, "variants": summaries, "release": releases}
     write_atomically(out_dir / "summary.json", lambda h: json.dump(report, h, indent=2))
     _print_table(summaries, noise_floor)
+    _print_release(releases)
     plot = out_dir / "forces.png"
     try:
         _plot(sim, rendered, plot)
@@ -74,6 +76,60 @@ def _print_table(summaries: dict, noise_floor: float) -> None:
         print(f"{name:20s}" + "".join(f"{s['phases'][c]['mae_n']:10.3f}" for c in cols)
               + f"{s['nonlinear_fraction']:7.0%}{1e3 * kick.get('time_to_below_0_05_n_s', 0.0):8.1f}ms")
     print("release: time from letting go of the handle until the rendered force stays below 0.05 N")
+
+
+def release_instants(sim) -> dict[str, int]:
+    """Two moments to let go in contact: holding still, and moving at the largest force."""
+    kin_speed = np.linalg.norm(np.gradient(sim.pos_m, sim.t_s, axis=0), axis=1)
+    force = np.linalg.norm(sim.true_force_n, axis=1)
+    hold = np.flatnonzero(sim.phase == PHASES.index("hold"))
+    moving = np.flatnonzero((sim.phase == PHASES.index("contact")) & (kin_speed > 5e-3))
+    out = {}
+    if hold.size:
+        out["still"] = int(hold[-1])
+    if moving.size:
+        out["moving"] = int(moving[np.argmax(force[moving])])
+    return out
+
+
+def release_study(sim) -> dict:
+    """Kick-back when the hand lets go in contact, per motion definition and gate."""
+    from nima_app.release import simulate_release
+    from shared.motion import MotionDefinition, increment_basis, kinematics
+    from shared.nima import Identifier
+
+    kin = kinematics(sim.t_s, sim.pos_m, 30.0)
+    inc = increment_basis(sim.t_s, kin, 0.3)
+    out: dict = {}
+    for name, k in release_instants(sim).items():
+        out[name] = {"t_s": float(sim.t_s[k]), "force_n": float(np.linalg.norm(sim.true_force_n[k])),
+                     "speed_m_s": float(np.linalg.norm(kin[k, 1]))}
+        for definition in MotionDefinition:
+            idf = Identifier(motion_def=definition)
+            source = inc if definition is MotionDefinition.INCREMENT else kin
+            for j in range(k + 1):
+                idf.add(sim.t_s[j], source[j], sim.force_n[j])
+            model, _ = idf.identify()
+            for mode in ("deadman", "inferred", "velocity"):
+                r = simulate_release(model, kin[k, 0], kin[k, 1], mode)
+                out[name][f"{definition.value}/{mode}"] = {"peak_force_n": r.peak_force_n, "travel_m": r.travel_m,
+                                                          "time_to_below_0_05_n_s": r.time_to_below_0_05_n_s}
+    return out
+
+
+def _print_release(releases: dict) -> None:
+    print("\nletting go of the handle in contact (a free 0.3 kg handle, 0.5 s after release):")
+    print(f"{'when':28s}{'u / gate':44s}{'peak N':>8s}{'travel mm':>11s}{'settle ms':>11s}")
+    labels = {"deadman": "presence (deadman)", "inferred": "presence (inferred release)", "velocity": "velocity"}
+    for when, r in releases.items():
+        head = f"{when}: {r['force_n']:.1f} N, {1e3 * r['speed_m_s']:.0f} mm/s"
+        for key, v in r.items():
+            if "/" not in key:
+                continue
+            definition, mode = key.split("/")
+            print(f"{head:28s}{definition + ' / ' + labels[mode]:44s}{v['peak_force_n']:8.2f}{1e3 * v['travel_m']:11.1f}"
+                  f"{1e3 * v['time_to_below_0_05_n_s']:11.0f}")
+            head = ""
 
 
 def _plot(sim, rendered: dict, path: Path) -> None:

@@ -781,7 +781,8 @@ class ReleaseConfig:
     """Released when the acceleration along the force reaches this share of f/m."""
     min_force_n: float = 0.3
     """Below this rendered force free motion is too small to tell from the hand."""
-    confirm_s: float = 0.01
+    confirm_s: float = 0.003
+    """Free motion must last this long: 3 ms of a 0.3 kg handle under 3 N moves it 0.05 mm."""
     still_m_s: float = 1e-3
     rearm_still_s: float = 0.2
 
