@@ -70,6 +70,8 @@ def _add_method_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--selection", choices=("holdout", "bic"), default="holdout", help="order selection: error on the newest held-out samples (default) or BIC")
     g.add_argument("--update-hz", type=_positive, default=100.0, help="rate at which the follower publishes a model [Hz] (default 100)")
     g.add_argument("--max-force-n", type=_positive, default=8.0, help="largest rendered force [N] (default 8)")
+    g.add_argument("--dfr", action="store_true",
+                   help="direct force reflection instead of NIMA, the baseline: render the measured force itself, delayed by --delay-s")
 
 
 def offline_config(args: argparse.Namespace):
@@ -84,6 +86,7 @@ def offline_config(args: argparse.Namespace):
         render=RenderConfig(gate=args.gate, max_force_n=args.max_force_n),
         delay_s=args.delay_s,
         update_hz=args.update_hz,
+        direct=args.dfr,
     )
 
 
@@ -106,7 +109,7 @@ def summarize(rec, result, args: argparse.Namespace, reference_n: np.ndarray | N
     summary = {
         "rows": int(len(rec.t_s)),
         "duration_s": float(rec.t_s[-1] - rec.t_s[0]),
-        "method": {"orders": list(args.orders), "window_s": args.window_s, "delay_s": args.delay_s, "gate": args.gate,
+        "method": {"name": "dfr" if args.dfr else ("ima" if args.orders == (1,) else "nima"), "orders": list(args.orders), "window_s": args.window_s, "delay_s": args.delay_s, "gate": args.gate,
                    "motion_def": args.motion_def, "selection": args.selection, "update_hz": args.update_hz},
         "windows": int(len(result.window_orders)),
         "order_histogram": result.order_histogram(),

@@ -21,6 +21,7 @@ VARIANTS = {
     "ima-velocity-gate": ["--orders", "1", "--gate", "velocity"],
     "nima-increment-u": ["--motion-def", "increment"],
     "ima-increment-u": ["--orders", "1", "--motion-def", "increment"],
+    "dfr": ["--dfr"],
 }
 
 

@@ -1,6 +1,7 @@
 """NIMA on a recording, causally, exactly as the follower and the leader would run it.
 
-The follower side feeds every (motion, force) sample into an ``Identifier`` and publishes a
+With ``direct`` the follower instead sends every measured force and the leader renders the
+newest that has arrived: direct force reflection, the baseline. Otherwise the follower side feeds every (motion, force) sample into an ``Identifier`` and publishes a
 model every 1/``update_hz`` seconds; the model reaches the leader ``delay_s`` later. The leader
 side renders, at every sample time, the newest model that has arrived, against the motion at
 that time, through the full rendering law (support and force clamps, gate, staleness fade,
@@ -28,6 +29,8 @@ class OfflineConfig:
     """One-way delay from the follower's publication to the leader's use of a model."""
     update_hz: float = 100.0
     """Rate at which the follower identifies and publishes a model."""
+    direct: bool = False
+    """Direct force reflection instead of NIMA: every measured force is sent and rendered."""
 
     def __post_init__(self) -> None:
         if not (self.delay_s >= 0 and np.isfinite(self.delay_s)):
@@ -78,6 +81,8 @@ def run_offline(t_s: np.ndarray, pos_m: np.ndarray, force_n: np.ndarray, held: n
     out_orders = np.zeros((n, 3), dtype=int)
     window_orders: list[tuple[int, int, int]] = []
     speed = np.linalg.norm(kin[:, 1, :], axis=1)
+    if cfg.direct:
+        return _run_direct(t_s, force_n, cfg, renderer, progress)
     for j in range(n):
         t = t_s[j]
         identifier.add(t, follower_input[j], force_n[j])
@@ -97,3 +102,20 @@ def run_offline(t_s: np.ndarray, pos_m: np.ndarray, force_n: np.ndarray, held: n
         if progress is not None:
             progress(j)
     return OfflineResult(out_force, out_orders, np.array(window_orders, dtype=int).reshape(-1, 3))
+
+
+def _run_direct(t_s: np.ndarray, force_n: np.ndarray, cfg: OfflineConfig, renderer: ForceRenderer,
+                progress: Callable[[int], None] | None) -> OfflineResult:
+    """DFR: the leader renders, at t, the newest force measured at or before t − delay_s."""
+    n = len(t_s)
+    out = np.zeros((n, 3))
+    arrived = np.searchsorted(t_s + cfg.delay_s, t_s, side="right") - 1  # newest sample arrived by t
+    for j in range(n):
+        i = arrived[j]
+        if i >= 0:
+            out[j] = renderer.step_direct(t_s[j], force_n[i], t_s[j] - (t_s[i] + cfg.delay_s))
+        else:
+            out[j] = renderer.step_direct(t_s[j], None, np.inf)
+        if progress is not None:
+            progress(j)
+    return OfflineResult(out, np.zeros((n, 3), dtype=int), np.zeros((0, 3), dtype=int))

@@ -37,7 +37,8 @@ Choices the thesis leaves open, made here:
   into the range, so a degree-5 polynomial is never evaluated where it was not fitted.
 
 The rendering law of the leader, ``f_d = gate · clamp(M · X(t))`` with staleness fade and
-bounded rate of change, is ``ForceRenderer`` below; its pieces are pure functions.
+bounded rate of change, is ``ForceRenderer`` below; its pieces are pure functions. IMA is
+identification with ``orders=(1,)``; DFR, the baseline, is ``ForceRenderer.step_direct``.
 """
 
 from __future__ import annotations
@@ -761,10 +762,24 @@ class ForceRenderer:
         return limit_norm(weight * evaluate(model, basis), cfg.max_force_n)
 
     def step(self, t_s: float, model: ImpedanceModel | None, model_age_s: float, basis: np.ndarray, speed_m_s: float, held: bool = True) -> np.ndarray:
+        return self._apply(t_s, self.target(model, model_age_s, basis, speed_m_s, held))
+
+    def step_direct(self, t_s: float, measured_n: np.ndarray | None, measured_age_s: float) -> np.ndarray:
+        """Direct force reflection (DFR), the baseline: render the last measured force received.
+
+        The same force bound, rate limits and staleness fade apply; there is no gate, which is
+        the baseline's point: DFR pushes whatever the follower last measured.
+        """
+        cfg = self.config
+        if measured_n is None:
+            return self._apply(t_s, np.zeros(N_AXES))
+        weight = staleness_fade(measured_age_s, cfg.stale_s, cfg.fade_s)
+        return self._apply(t_s, limit_norm(weight * np.asarray(measured_n, dtype=float), cfg.max_force_n))
+
+    def _apply(self, t_s: float, target: np.ndarray) -> np.ndarray:
         cfg = self.config
         dt = 0.0 if self._t is None else max(t_s - self._t, 0.0)
         self._t = t_s
-        target = self.target(model, model_age_s, basis, speed_m_s, held)
         self._force = limit_norm(limit_rate(self._force, target, dt, cfg.max_rise_n_s, cfg.max_fall_n_s), cfg.max_force_n)
         return self._force.copy()
 

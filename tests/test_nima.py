@@ -408,3 +408,17 @@ def test_config_validation() -> None:
     idf.add(1.0, np.zeros((3, 3)), np.zeros(3))
     with pytest.raises(ValueError):
         idf.add(0.5, np.zeros((3, 3)), np.zeros(3))
+
+
+def test_direct_force_reflection_renders_the_measured_force_within_limits() -> None:
+    renderer = ForceRenderer(RenderConfig(max_force_n=5.0, stale_s=0.1, fade_s=0.05))
+    for k in range(100):
+        f = renderer.step_direct(k * 1e-3, np.array([0.0, 0.0, 1.0]), 0.0)
+    assert f == pytest.approx([0.0, 0.0, 1.0])
+    for k in range(100, 400):
+        f = renderer.step_direct(k * 1e-3, np.array([0.0, 0.0, 50.0]), 0.0)
+    assert np.linalg.norm(f) == pytest.approx(5.0)
+    assert np.all(renderer.step_direct(0.5, np.array([0.0, 0.0, 50.0]), 1.0) <= 5.0)
+    for k in range(600, 700):  # stale measurements fade out; no measurement renders nothing
+        f = renderer.step_direct(k * 1e-3, None, np.inf)
+    assert np.all(f == 0.0)
