@@ -2,12 +2,14 @@
 
     python bench/bench_nima.py [--updates 400] [--ticks 20000]
 
-1. One identification update for 3 axes × 5 orders — add the newest sample, drop the oldest,
-   solve every order on the training part and on the whole window, score on the held-out
-   part, choose — with the sliding sufficient statistics, against a naive per-update refit
+1. One identification update for 3 axes × 5 orders — add the newest sample(s), drop the
+   oldest, solve every order on the training part and on the whole window, score on the
+   held-out part, choose — with the sliding sufficient statistics, against a naive refit
    that builds the window's features from scratch and solves each (axis, order) with
    ``numpy.linalg.lstsq``, the same selection on top. Both run interleaved in the same process
    on the same samples; the ratio is what to read, the microseconds are for this machine.
+   Measured per sample (identification at the sensor's rate) and per 10 ms burst of 20
+   samples (a model at 100 Hz, as the follower publishes).
 2. One rendering tick of the leader (motion basis, model evaluation, gate, fade, limits),
    against the 1 ms period of a 1 kHz haptic loop.
 
@@ -47,14 +49,15 @@ def naive_identify(motion: np.ndarray, force: np.ndarray, reference: np.ndarray,
     return chosen
 
 
-def bench_identification(updates: int, blocks: int = 5) -> None:
+def bench_identification(updates: int, blocks: int = 5, burst: int = 1, window_s: float = 0.3) -> None:
+    """``burst`` samples enter (and as many leave) the window per update."""
     rec = synthesize(seed=0)
     kin = kinematics(rec.t_s, rec.pos_m, 30.0)
-    config = IdentifyConfig()
-    start = int(np.searchsorted(rec.t_s, 3.0))  # inside the contact phase
+    config = IdentifyConfig(window_s=window_s)
+    start = int(np.searchsorted(rec.t_s, 2.5))  # inside the contact phase
     idf = Identifier(config)
-    for k in range(start - int(0.4 * 2000), start):
-        idf.add(rec.t_s[k], kin[k], rec.force_n[k])
+    warm = int(window_s * 2000) + 200
+    idf.add_batch(rec.t_s[start - warm : start], kin[start - warm : start], rec.force_n[start - warm : start])
     n_window = int(round(config.window_s * 2000))
     n_holdout = int(round(config.holdout_s * 2000))
     sliding_us: list[float] = []
@@ -63,24 +66,26 @@ def bench_identification(updates: int, blocks: int = 5) -> None:
     k = start
     per_block = max(updates // blocks, 1)
     for _ in range(blocks):
+        first = k
         for _ in range(per_block):
             t0 = time.perf_counter_ns()
-            idf.add(rec.t_s[k], kin[k], rec.force_n[k])
+            idf.add_batch(rec.t_s[k : k + burst], kin[k : k + burst], rec.force_n[k : k + burst])
             t1 = time.perf_counter_ns()
             idf.identify()
             t2 = time.perf_counter_ns()
             add_us.append((t1 - t0) / 1e3)
             sliding_us.append((t2 - t0) / 1e3)
-            k += 1
+            k += burst
         for j in range(per_block):
-            kk = k - per_block + j
-            window = slice(kk - n_window + 1, kk + 1)
+            end = first + (j + 1) * burst
+            window = slice(end - n_window, end)
             t0 = time.perf_counter_ns()
             naive_identify(kin[window], rec.force_n[window], idf.reference_pos_m, config, n_holdout)
             naive_us.append((time.perf_counter_ns() - t0) / 1e3)
     s, n, a = statistics.median(sliding_us), statistics.median(naive_us), statistics.median(add_us)
-    print(f"identification update, 3 axes x 5 orders, {n_window}-sample window ({len(sliding_us)} updates each, interleaved):")
-    print(f"  sliding statistics   median {s:9.1f} us   (of which add newest/drop oldest: {a:.1f} us)")
+    print(f"identification update, 3 axes x 5 orders, {n_window}-sample window, {burst} new sample(s) per update "
+          f"({len(sliding_us)} updates each, interleaved):")
+    print(f"  sliding statistics   median {s:9.1f} us   (of which the statistics update: {a:.1f} us)")
     print(f"  naive refit (lstsq)  median {n:9.1f} us")
     print(f"  ratio naive/sliding  {n / s:9.1f} x")
     print(f"  statistics update alone vs naive refit: {n / a:.0f} x")
@@ -114,7 +119,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--updates", type=int, default=400, help="identification updates per method")
     parser.add_argument("--ticks", type=int, default=20000, help="rendering ticks")
     args = parser.parse_args(argv)
-    bench_identification(args.updates)
+    bench_identification(args.updates, burst=1)
+    bench_identification(args.updates, burst=20)  # 10 ms of 2 kHz samples per 100 Hz model
+    bench_identification(args.updates, burst=20, window_s=1.0)  # the refit grows with the window
     bench_render(args.ticks)
 
 

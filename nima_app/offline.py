@@ -83,10 +83,12 @@ def run_offline(t_s: np.ndarray, pos_m: np.ndarray, force_n: np.ndarray, held: n
     speed = np.linalg.norm(kin[:, 1, :], axis=1)
     if cfg.direct:
         return _run_direct(t_s, force_n, cfg, renderer, progress)
+    pending = 0  # first sample not yet given to the identifier: samples go in per publication
     for j in range(n):
         t = t_s[j]
-        identifier.add(t, follower_input[j], force_n[j])
         if t >= next_publish_s:
+            identifier.add_batch(t_s[pending : j + 1], follower_input[pending : j + 1], force_n[pending : j + 1])
+            pending = j + 1
             published, _ = identifier.identify()
             window_orders.append(published.orders)
             in_flight.append((t + cfg.delay_s, published))

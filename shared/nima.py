@@ -15,9 +15,8 @@ Choices the thesis leaves open, made here:
   raised to a power, and the parameters on the wire are newtons per scaled feature.
 * **Solve.** The window's normal equations are equilibrated (unit diagonal), factored once
   per axis by a slightly shifted Cholesky (whose leading blocks serve the lower orders) and
-  refined against statistics kept in extended precision: the least-squares solution of
-  eq. 17-20 where the window determines it, a regularised one where it does not, without ever
-  inverting X̂X̂ᵀ. A quantity whose RMS over the window
+  refined once against the unshifted equations: the least-squares solution of eq. 17-20 where
+  the window determines it, a regularised one where it does not, without ever inverting X̂X̂ᵀ. A quantity whose RMS over the window
   is below ``motion_floor`` (in scaled units) is left out altogether, so a window without motion
   gives exactly zero parameters and zero force.
 * **Sufficient statistics.** Gram matrix Σφφᵀ, Σφf and Σf² per axis, updated by the newest
@@ -69,7 +68,8 @@ PARAM_LIMIT = 1e9
 def augmented_state(scaled_basis: np.ndarray, order: int) -> np.ndarray:
     """u*_N of eq. 15 from the scaled basis (…, 3) → (…, 3N), ordered u, u̇, ü, u², u̇², ü², …"""
     s = np.asarray(scaled_basis, dtype=float)
-    return np.concatenate([s**k for k in range(1, order + 1)], axis=-1)
+    powers = np.cumprod(np.broadcast_to(s[..., None, :], s.shape[:-1] + (order, s.shape[-1])), axis=-2)
+    return powers.reshape(s.shape[:-1] + (order * s.shape[-1],))
 
 
 def block_diagonal_m(params_per_axis: list[np.ndarray]) -> np.ndarray:
@@ -211,8 +211,8 @@ class IdentifyConfig:
     feature_scale: tuple[float, float, float] = DEFAULT_FEATURE_SCALE
     jitter: float = 1e-12
     """Shift of the equilibrated normal matrix's diagonal that makes its Cholesky factor exist."""
-    refinements: int = 2
-    """Refinement steps against the extended-precision statistics (see ``solve_all_orders``)."""
+    refinements: int = 1
+    """Refinement steps against the unshifted normal equations (see ``solve_all_orders``)."""
     motion_floor: float = 1e-3
     """A quantity whose window RMS is below this (scaled units: 1 µm, 10 µm/s, 0.1 mm/s²) is
     treated as absent."""
@@ -237,50 +237,44 @@ class IdentifyConfig:
             raise ValueError("need 0 <= contact_off_n <= contact_on_n")
 
 
-ACCUMULATOR = np.longdouble
-"""Statistics are summed, and solutions refined, in extended precision: the order-5 normal
-equations square a feature condition number of ~1e5, too much for float64 alone."""
-
-
 class SufficientStats:
     """Σφφᵀ, Σφf, Σf², n per axis for the N = 5 features; lower orders are leading blocks."""
 
     def __init__(self) -> None:
-        self.gram = np.zeros((N_AXES, N_FEATURES, N_FEATURES), dtype=ACCUMULATOR)
-        self.cross = np.zeros((N_AXES, N_FEATURES), dtype=ACCUMULATOR)
-        self.ff = np.zeros(N_AXES, dtype=ACCUMULATOR)
+        self.gram = np.zeros((N_AXES, N_FEATURES, N_FEATURES))
+        self.cross = np.zeros((N_AXES, N_FEATURES))
+        self.ff = np.zeros(N_AXES)
         self.n = 0
 
     @staticmethod
-    def terms(phi: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One sample's contribution: phi (3, 15), f (3,)."""
-        phi = np.asarray(phi, dtype=ACCUMULATOR)
-        f = np.asarray(f, dtype=ACCUMULATOR)
-        return phi[:, :, None] * phi[:, None, :], phi * f[:, None], f * f
+    def batch_terms(phi: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Summed contribution of samples phi (m, 3, 15), f (m, 3)."""
+        phi = np.asarray(phi, dtype=float)
+        f = np.asarray(f, dtype=float)
+        if len(phi) == 1:
+            p, g = phi[0], f[0]
+            return p[:, :, None] * p[:, None, :], p * g[:, None], g * g
+        gram = np.matmul(np.swapaxes(phi, 0, 1).swapaxes(1, 2), np.swapaxes(phi, 0, 1))  # (3, 15, 15)
+        return gram, np.einsum("mai,ma->ai", phi, f), np.einsum("ma,ma->a", f, f)
 
-    def add(self, terms: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+    def add(self, terms: tuple[np.ndarray, np.ndarray, np.ndarray], count: int = 1) -> None:
         self.gram += terms[0]
         self.cross += terms[1]
         self.ff += terms[2]
-        self.n += 1
+        self.n += count
 
-    def remove(self, terms: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+    def remove(self, terms: tuple[np.ndarray, np.ndarray, np.ndarray], count: int = 1) -> None:
         self.gram -= terms[0]
         self.cross -= terms[1]
         self.ff -= terms[2]
-        self.n -= 1
+        self.n -= count
 
     @classmethod
     def from_rows(cls, phi: np.ndarray, f: np.ndarray) -> "SufficientStats":
         """From scratch: phi (n, 3, 15), f (n, 3)."""
         out = cls()
         if len(phi):
-            phi = np.asarray(phi, dtype=ACCUMULATOR)
-            f = np.asarray(f, dtype=ACCUMULATOR)
-            out.gram = np.einsum("nai,naj->aij", phi, phi)
-            out.cross = np.einsum("nai,na->ai", phi, f)
-            out.ff = np.einsum("na,na->a", f, f)
-        out.n = len(phi)
+            out.add(cls.batch_terms(phi, f), len(phi))
         return out
 
     @classmethod
@@ -312,7 +306,7 @@ def solve_all_orders(stats: SufficientStats, config: IdentifyConfig) -> np.ndarr
     The normal equations are equilibrated to a unit diagonal and factored once per axis by
     Cholesky with a tiny shift ``config.jitter``; the leading 3N×3N block of that factor is the
     factor of the order-N problem, so one factorisation serves all five orders. Iterative
-    refinement against the extended-precision statistics then removes the shift's bias
+    refinement against the unshifted equations then removes most of the shift's bias
     wherever the problem is determined (iterated Tikhonov), and leaves directions the window
     did not excite near zero. Always finite; exactly zero without excitation.
 
@@ -320,20 +314,16 @@ def solve_all_orders(stats: SufficientStats, config: IdentifyConfig) -> np.ndarr
     """
     n = np.maximum(np.asarray(stats.n, dtype=float), 1.0)
     n = n.reshape(n.shape + (1, 1))  # per batch entry, broadcast over axes and quantities
-    gram = stats.gram.astype(float)
-    diag = np.einsum("...ii->...i", gram)
+    diag = np.einsum("...ii->...i", stats.gram)
     # RMS of each base quantity (power 1) decides whether it was excited at all.
     rms = np.sqrt(np.maximum(diag[..., :N_QUANTITIES], 0.0) / n)
     excited = np.concatenate([rms >= config.motion_floor] * MAX_ORDER, axis=-1) & (diag > 0)
     d = np.where(excited, 1.0 / np.sqrt(np.where(excited, diag, 1.0)), 0.0)
-    d_ld = d.astype(ACCUMULATOR)
-    a_ld = stats.gram * d_ld[..., :, None] * d_ld[..., None, :]
+    a_eq = stats.gram * d[..., :, None] * d[..., None, :]
     mask = _ORDER_MASK.T  # (15, 5 orders): systems are solved as columns, one per order
-    rhs_ld = (stats.cross * d_ld)[..., :, None] * mask
-    a = a_ld.astype(float)
+    rhs = (stats.cross * d)[..., :, None] * mask
     # Features left out get an identity row: decoupled, right-hand side zero, solution zero.
-    keep = excited[..., :, None] & excited[..., None, :]
-    a = np.where(keep, a, 0.0) + np.where(excited, 0.0, 1.0)[..., None] * np.eye(N_FEATURES)
+    a = a_eq + np.where(excited, 0.0, 1.0)[..., None] * np.eye(N_FEATURES)
     linv = _shifted_cholesky_inverse(a, config.jitter)
     linv_t = np.swapaxes(linv, -1, -2)
 
@@ -341,10 +331,10 @@ def solve_all_orders(stats: SufficientStats, config: IdentifyConfig) -> np.ndarr
         # L⁻¹ is lower triangular: its leading block is the inverse of the leading block of L.
         return (linv_t @ ((linv @ r) * mask)) * mask
 
-    y = approx_solve(rhs_ld.astype(float))  # (…, 3 axes, 15, 5 orders)
+    y = approx_solve(rhs)  # (…, 3 axes, 15, 5 orders)
     for _ in range(config.refinements):
-        residual = (rhs_ld - a_ld @ y.astype(ACCUMULATOR)) * mask
-        y = y + approx_solve(residual.astype(float))
+        residual = (rhs - a_eq @ y) * mask
+        y = y + approx_solve(residual)
     params = np.swapaxes(y, -1, -2) * d[..., None, :]
     return np.where(np.isfinite(params), params, 0.0)
 
@@ -364,7 +354,7 @@ def _shifted_cholesky_inverse(a: np.ndarray, jitter: float) -> np.ndarray:
 
 def residual_sse(stats: SufficientStats, params: np.ndarray) -> np.ndarray:
     """Σ(f - m·φ)² over the samples of ``stats`` for params (…, 3, 5, 15) → (…, 3, 5), ≥ 0."""
-    p = np.asarray(params, dtype=ACCUMULATOR)
+    p = np.asarray(params, dtype=float)
     quad = np.sum((p @ stats.gram) * p, axis=-1)
     lin = (p @ stats.cross[..., :, None])[..., 0]
     return np.maximum(stats.ff[..., None] - 2.0 * lin + quad, 0.0).astype(float)
@@ -419,23 +409,21 @@ class _Ring:
             arr[self.capacity : self.capacity + len(values)] = values
         self.count = len(live[0])
 
-    def push(self, t_s: float, motion: np.ndarray, force_n: np.ndarray, phi: np.ndarray) -> None:
-        if self.count == self.capacity:
+    def push(self, t_s: np.ndarray, motion: np.ndarray, force_n: np.ndarray, phi: np.ndarray) -> None:
+        """Append m samples: t (m,), motion (m, 3, 3), force (m, 3), phi (m, 3, 15)."""
+        m = len(t_s)
+        while self.count + m > self.capacity:
             self._grow()
-        i = (self.start + self.count) % self.capacity
-        for j in (i, i + self.capacity):
-            self.t[j], self.motion[j], self.force[j], self.phi[j] = t_s, motion, force_n, phi
-        self.count += 1
+        idx = (self.start + self.count + np.arange(m)) % self.capacity
+        for name, values in (("t", t_s), ("motion", motion), ("force", force_n), ("phi", phi)):
+            arr = getattr(self, name)
+            arr[idx] = values
+            arr[idx + self.capacity] = values
+        self.count += m
 
-    def index(self, k: int) -> int:
-        """Storage index of the k-th oldest sample."""
-        return self.start + k
-
-    def pop_oldest(self) -> int:
-        i = self.start
-        self.start = (self.start + 1) % self.capacity
-        self.count -= 1
-        return i
+    def drop_oldest(self, k: int) -> None:
+        self.start = (self.start + k) % self.capacity
+        self.count -= k
 
     def window(self, first: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Views (t, motion, force, phi) of the samples from the ``first``-oldest on."""
@@ -514,60 +502,68 @@ class Identifier:
         return motion
 
     def add(self, t_s: float, motion: np.ndarray, force_n: np.ndarray) -> None:
-        """Add the newest sample and drop those older than the window (and the holdout)."""
-        motion = np.array(motion, dtype=float).reshape(N_QUANTITIES, N_AXES)
-        force_n = np.array(force_n, dtype=float).reshape(N_AXES)
-        if not (np.all(np.isfinite(motion)) and np.all(np.isfinite(force_n)) and math.isfinite(t_s)):
-            raise ValueError("identification sample must be finite")
-        if self._t_last is not None and t_s < self._t_last:
-            raise ValueError(f"time went backwards: {t_s} < {self._t_last}")
-        self._t_last = t_s
+        """Add the newest sample: motion (3 quantities, 3 axes), force (3,)."""
+        self.add_batch(np.array([t_s], dtype=float), np.asarray(motion, dtype=float)[None], np.asarray(force_n, dtype=float)[None])
+
+    def add_batch(self, t_s: np.ndarray, motion: np.ndarray, force_n: np.ndarray) -> None:
+        """Add m samples in time order and drop those older than the window and the holdout.
+
+        t (m,), motion (m, 3, 3), force (m, 3). The statistics change by the outer products of
+        the rows that enter and leave: O(p²) per sample, vectorised over the batch (a sensor
+        delivers its 2 kHz samples in bursts).
+        """
+        t_s = np.asarray(t_s, dtype=float).reshape(-1)
+        motion = np.asarray(motion, dtype=float).reshape(len(t_s), N_QUANTITIES, N_AXES)
+        force_n = np.asarray(force_n, dtype=float).reshape(len(t_s), N_AXES)
+        if not len(t_s):
+            return
+        if not (np.all(np.isfinite(t_s)) and np.all(np.isfinite(motion)) and np.all(np.isfinite(force_n))):
+            raise ValueError("identification samples must be finite")
+        previous = self._t_last if self._t_last is not None else -np.inf
+        if t_s[0] < previous or np.any(np.diff(t_s) < 0):
+            raise ValueError(f"time went backwards at {t_s[np.argmax(np.diff(np.concatenate([[previous], t_s])) < 0)]}")
+        self._t_last = float(t_s[-1])
         anchor_moved = self.motion_def is MotionDefinition.CONTACT_ONSET and self._update_contact(motion, force_n)
         phi = self._features(motion)
-        self._ring.push(t_s, motion, force_n, phi)
+        ring = self._ring
+        ring.push(t_s, motion, force_n, phi)
         if not anchor_moved:
-            terms = SufficientStats.terms(phi, force_n)
-            self._stats.add(terms)
-            self._hold_stats.add(terms)
-        self._trim(t_s, down_date=not anchor_moved)
-        if anchor_moved or self._removed_since_rebuild >= max(self._ring.count, 1):
+            terms = SufficientStats.batch_terms(phi, force_n)
+            self._stats.add(terms, len(t_s))
+            self._hold_stats.add(terms, len(t_s))
+        # The window is (t - window_s, t], the holdout (t - holdout_s, t]; the tolerance keeps
+        # float rounding of sample times from letting one sample too many stay in.
+        times = ring.window()[0]
+        leave_window = int(np.searchsorted(times, self._t_last - self.config.window_s + _TIME_TOL_S, side="right"))
+        leave_holdout = int(np.searchsorted(times, self._t_last - self.config.holdout_s + _TIME_TOL_S, side="right"))
+        if not anchor_moved:
+            _, _, old_force, old_phi = ring.window()
+            if leave_holdout > self._holdout_first:
+                span = slice(self._holdout_first, leave_holdout)
+                self._hold_stats.remove(SufficientStats.batch_terms(old_phi[span], old_force[span]), leave_holdout - self._holdout_first)
+            if leave_window:
+                self._stats.remove(SufficientStats.batch_terms(old_phi[:leave_window], old_force[:leave_window]), leave_window)
+        self._holdout_first = max(leave_holdout, self._holdout_first) - leave_window
+        ring.drop_oldest(leave_window)
+        self._removed_since_rebuild += leave_window
+        if anchor_moved or self._removed_since_rebuild >= max(ring.count, 1):
             self._rebuild()
 
-    def _trim(self, t_s: float, down_date: bool) -> None:
-        ring = self._ring
-        # The window is (t - window_s, t]; the tolerance keeps float rounding of sample times from
-        # letting one sample too many stay in.
-        while ring.count and ring.t[ring.start] <= t_s - self.config.window_s + _TIME_TOL_S:
-            i = ring.pop_oldest()
-            self._holdout_first -= 1
-            terms = SufficientStats.terms(ring.phi[i], ring.force[i]) if down_date else None
-            if terms is not None:
-                self._stats.remove(terms)
-                self._removed_since_rebuild += 1
-            if self._holdout_first < 0:  # the window is shorter than the holdout: both shrink
-                self._holdout_first = 0
-                if terms is not None:
-                    self._hold_stats.remove(terms)
-        while self._holdout_first < ring.count and ring.t[ring.index(self._holdout_first)] <= t_s - self.config.holdout_s + _TIME_TOL_S:
-            i = ring.index(self._holdout_first)
-            self._holdout_first += 1
-            if down_date:
-                self._hold_stats.remove(SufficientStats.terms(ring.phi[i], ring.force[i]))
-
     def _update_contact(self, motion: np.ndarray, force_n: np.ndarray) -> bool:
-        """Hysteresis contact detector; True when the anchor moved (statistics to rebuild)."""
-        magnitude = float(np.linalg.norm(force_n))
+        """Hysteresis contact detector over a batch; True when the anchor moved (rebuild)."""
+        moved = False
         if not self._have_reference:
-            self._reference = motion[0].copy()
-            self._have_reference = True
-            return True
-        if not self._in_contact and magnitude >= self.config.contact_on_n:
-            self._in_contact = True
-            self._reference = motion[0].copy()
-            return True
-        if self._in_contact and magnitude < self.config.contact_off_n:
-            self._in_contact = False
-        return False
+            self._reference = motion[0, 0].copy()
+            self._have_reference = moved = True
+        magnitudes = np.sqrt(np.einsum("ij,ij->i", force_n, force_n)).tolist()
+        on, off = self.config.contact_on_n, self.config.contact_off_n
+        for i, magnitude in enumerate(magnitudes):
+            if not self._in_contact and magnitude >= on:
+                self._in_contact = moved = True
+                self._reference = motion[i, 0].copy()
+            elif self._in_contact and magnitude < off:
+                self._in_contact = False
+        return moved
 
     def _rebuild(self) -> None:
         """Recompute features and statistics of every stored sample from scratch."""

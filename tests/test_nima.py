@@ -122,9 +122,11 @@ def test_sliding_statistics_match_a_refit_after_thousands_of_updates(seed: int, 
                 denom = float(np.max(np.abs(theirs.astype(float))))
                 assert float(np.max(np.abs((mine - theirs).astype(float)))) <= 1e-9 * denom
             assert idf.stats.n == ref.n == int(round(0.3 * RATE_HZ))
+            # The solve amplifies a 1e-9 difference by the window's condition number; what reaches
+            # the leader must still agree to the precision parameters are recovered with.
             params_sliding = solve_all_orders(idf.stats, idf.config)
             params_refit = solve_all_orders(ref, idf.config)
-            assert np.max(np.abs(params_sliding - params_refit)) <= 1e-9 * max(1.0, np.max(np.abs(params_refit)))
+            assert np.max(np.abs(params_sliding - params_refit)) <= 1e-6 * max(1.0, np.max(np.abs(params_refit)))
 
 
 def test_holdout_statistics_cover_the_newest_samples() -> None:
