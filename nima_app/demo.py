@@ -34,12 +34,13 @@ def method_args(options: list[str]) -> argparse.Namespace:
     return parser.parse_args(options)
 
 
-def run_demo(out_dir: Path, seed: int = 0, delay_s: float = 0.0) -> int:
+def run_demo(out_dir: Path, seed: int = 0, delay_s: float = 0.0,
+             durations_s: tuple[float, float, float, float] = (2.0, 6.0, 2.0, 2.0)) -> int:
     from nima_app.cli import _run_with_progress, offline_config, summarize
     from nima_app.recording_csv import CsvRecording, write_atomically, write_recording, write_rendered
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    sim = synthesize(seed=seed)
+    sim = synthesize(seed=seed, durations_s=durations_s)
     labels = np.array(PHASES)[sim.phase]
     rec = CsvRecording(sim.t_s, sim.pos_m, sim.force_n, sim.held.astype(bool), labels)
     write_recording(out_dir / "recording.csv", sim.t_s, sim.pos_m, sim.force_n, sim.held, labels,
@@ -70,11 +71,13 @@ def run_demo(out_dir: Path, seed: int = 0, delay_s: float = 0.0) -> int:
 
 def _print_table(summaries: dict, noise_floor: float) -> None:
     cols = list(PHASES) + ["all"]
-    print(f"MAE of |rendered - measured| [N] per phase (sensor noise alone: {noise_floor:.3f} N)")
-    print(f"{'variant':20s}" + "".join(f"{c:>10s}" for c in cols) + f"{'N>1':>7s}{'release':>10s}")
+    print(f"MAE of |rendered - measured| [N] per phase (sensor noise alone: {noise_floor:.3f} N); "
+          "'contact*': against the noise-free force")
+    print(f"{'variant':20s}" + "".join(f"{c:>10s}" for c in cols) + f"{'contact*':>10s}{'N>1':>7s}{'release':>10s}")
     for name, s in summaries.items():
         kick = s.get("kickback") or {}
         print(f"{name:20s}" + "".join(f"{s['phases'][c]['mae_n']:10.3f}" for c in cols)
+              + f"{s['vs_true']['contact']['mae_n']:10.3f}"
               + f"{s['nonlinear_fraction']:7.0%}{1e3 * kick.get('time_to_below_0_05_n_s', 0.0):8.1f}ms")
     print("release: time from letting go of the handle until the rendered force stays below 0.05 N")
 
