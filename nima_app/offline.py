@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from shared.motion import MotionConfig, MotionDefinition, increment_basis, kinematics
-from shared.nima import MAX_ORDER, ForceRenderer, IdentifyConfig, Identifier, ImpedanceModel, RenderConfig, leader_basis
+from shared.nima import AXIS_NAMES, MAX_ORDER, ForceRenderer, IdentifyConfig, Identifier, ImpedanceModel, RenderConfig, leader_basis
 
 
 @dataclass(frozen=True)
@@ -55,8 +55,8 @@ class OfflineResult:
 
     def order_histogram(self) -> dict[str, list[int]]:
         """Per axis and in all, how many windows chose N = 1…5."""
-        hist = {axis: [int(np.sum(self.window_orders[:, i] == n)) for n in range(1, MAX_ORDER + 1)] for i, axis in enumerate("xyz")}
-        hist["all"] = [sum(hist[a][n] for a in "xyz") for n in range(MAX_ORDER)]
+        hist = {axis: [int(np.sum(self.window_orders[:, i] == n)) for n in range(1, MAX_ORDER + 1)] for i, axis in enumerate(AXIS_NAMES)}
+        hist["all"] = [sum(hist[a][n] for a in AXIS_NAMES) for n in range(MAX_ORDER)]
         return hist
 
 

@@ -15,20 +15,19 @@ Choices the thesis leaves open, made here:
   raised to a power, and the parameters on the wire are newtons per scaled feature.
 * **Solve.** The window's normal equations are equilibrated (unit diagonal), factored once
   per axis by a slightly shifted Cholesky (whose leading blocks serve the lower orders) and
-  refined once against the unshifted equations: the least-squares solution of eq. 17-20 where
-  the window determines it, a regularised one where it does not, without ever inverting X̂X̂ᵀ. A quantity whose RMS over the window
-  is below ``motion_floor`` (in scaled units) is left out altogether, so a window without motion
-  gives exactly zero parameters and zero force.
+  refined once against the unshifted equations: the least-squares solution of eq. 17-20,
+  without ever inverting X̂X̂ᵀ. A quantity whose RMS over the window is below
+  ``motion_floor`` (in scaled units) is left out altogether, so a window without motion gives
+  exactly zero parameters and zero force.
 * **Regularisation.** Over a window of smooth hand motion u, u̇ and ü are nearly collinear; an
   unregularised high-order fit then follows the sensor noise along the directions the window
   does not determine and predicts badly outside it (the held-out score rejects it and N = 1
   wins). A ridge on the equilibrated equations, λ = ``ridge_scale`` × (residual of the
   order-5 fit / Σf²) per axis, an empirical noise-to-signal ratio taken from the previous
-  identification, shrinks just those
-  directions: a noise-free window is solved exactly, a window of noise alone (free motion)
-  shrinks to nearly zero force. On the simulated tissue (seed 0) it takes NIMA's error in
-  motion with contact from 0.106 N to 0.059 N against the true force, and the share of
-  windows choosing N > 1 from 16 % to 44 %.
+  identification, shrinks just those directions: a noise-free window is solved exactly, a
+  window of noise alone (free motion) shrinks to nearly zero force. On the simulated tissue
+  (seed 0) it takes NIMA's error in motion with contact from 0.106 N to 0.062 N against the
+  true force, and the share of windows choosing N > 1 from 16 % to 44 %.
 * **Sufficient statistics.** Gram matrix Σφφᵀ, Σφf and Σf² per axis, updated by the newest
   sample and down-dated by the oldest: an update costs O(p²), p = 15. The order-N problem is the
   leading 3N×3N block of the N = 5 one. To bound rounding drift the statistics are rebuilt from
@@ -54,8 +53,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import cached_property
 from enum import Enum
+from functools import cached_property
 
 import numpy as np
 
