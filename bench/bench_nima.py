@@ -3,11 +3,11 @@
     python bench/bench_nima.py [--updates 400] [--ticks 20000]
 
 1. One identification update for 3 axes × 5 orders — add the newest sample(s), drop the
-   oldest, solve every order on the training part and on the whole window, score on the
-   held-out part, choose — with the sliding sufficient statistics, against a naive refit
-   that builds the window's features from scratch and solves each (axis, order) with
-   ``numpy.linalg.lstsq``, the same selection on top. Both run interleaved in the same process
-   on the same samples; the ratio is what to read, the microseconds are for this machine.
+   oldest, solve every order, score and choose — with the sliding sufficient statistics,
+   against a naive refit that builds the window's features from scratch and solves each
+   (axis, order) with ``numpy.linalg.lstsq``, the same selection (BIC) on top. Both run
+   interleaved in the same process on the same samples; the ratio is what to read, the
+   microseconds are for this machine.
    Measured per sample (identification at the sensor's rate) and per 10 ms burst of 20
    samples (a model at 100 Hz, as the follower publishes).
 2. One rendering tick of the leader (motion basis, model evaluation, gate, fade, limits),
@@ -26,26 +26,32 @@ import numpy as np
 
 from follower.world import synthesize
 from shared.motion import increment_basis, kinematics
-from shared.nima import MAX_ORDER, N_QUANTITIES, ForceRenderer, IdentifyConfig, Identifier, augmented_state, leader_basis
+from shared.nima import MAX_ORDER, N_QUANTITIES, ForceRenderer, IdentifyConfig, Identifier, Selection, augmented_state, leader_basis
 
 
 def naive_identify(motion: np.ndarray, force: np.ndarray, reference: np.ndarray, config: IdentifyConfig, n_holdout: int) -> list[int]:
-    """Per-update refit from scratch: features of the whole window, lstsq per axis and order."""
+    """Per-update refit from scratch: features of the whole window, lstsq per axis and order,
+    the configured selection on top."""
     basis = motion.copy()
     basis[:, 0, :] -= reference
     scaled = np.swapaxes(basis / np.asarray(config.feature_scale)[None, :, None], 1, 2)  # (n, axes, q)
     phi = augmented_state(scaled, MAX_ORDER)
-    train, hold = slice(0, len(phi) - n_holdout), slice(len(phi) - n_holdout, len(phi))
+    n = len(phi)
+    train, hold = slice(0, n - n_holdout), slice(n - n_holdout, n)
     chosen = []
     for i in range(3):
         scores = []
         for order in config.orders:
             k = N_QUANTITIES * order
-            m_train = np.linalg.lstsq(phi[train, i, :k], force[train, i], rcond=None)[0]
-            scores.append(float(np.sum((phi[hold, i, :k] @ m_train - force[hold, i]) ** 2)))
-            np.linalg.lstsq(phi[:, i, :k], force[:, i], rcond=None)  # the refit the model would send
+            m_full = np.linalg.lstsq(phi[:, i, :k], force[:, i], rcond=None)[0]  # the model to send
+            if config.selection is Selection.HOLDOUT:
+                m_train = np.linalg.lstsq(phi[train, i, :k], force[train, i], rcond=None)[0]
+                scores.append(float(np.sum((phi[hold, i, :k] @ m_train - force[hold, i]) ** 2)))
+            else:
+                rss = float(np.sum((phi[:, i, :k] @ m_full - force[:, i]) ** 2))
+                scores.append(n * np.log(rss / n + 1e-300) + k * np.log(n))
         best = min(scores)
-        chosen.append(next(o for o, s in zip(config.orders, scores) if s <= best * (1 + config.selection_tolerance) + 1e-12))
+        chosen.append(config.orders[scores.index(best)])
     return chosen
 
 

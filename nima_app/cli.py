@@ -67,7 +67,8 @@ def _add_method_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--motion-def", choices=("contact_onset", "increment"), default="contact_onset",
                    help="motion variable u: displacement since contact onset (default) or the thesis' literal increment over --increment-s")
     g.add_argument("--increment-s", type=_positive, default=0.3, help="lag of the increment definition [s] (default 0.3)")
-    g.add_argument("--selection", choices=("holdout", "bic"), default="holdout", help="order selection: error on the newest held-out samples (default) or BIC")
+    g.add_argument("--selection", choices=("bic", "holdout"), default="bic",
+                   help="order selection: Bayesian information criterion (default) or error on the newest 60 ms held out of the fit")
     g.add_argument("--update-hz", type=_positive, default=100.0, help="rate at which the follower publishes a model [Hz] (default 100)")
     g.add_argument("--max-force-n", type=_positive, default=8.0, help="largest rendered force [N] (default 8)")
     g.add_argument("--dfr", action="store_true",

@@ -26,20 +26,23 @@ Choices the thesis leaves open, made here:
   order-5 fit / Σf²) per axis, an empirical noise-to-signal ratio taken from the previous
   identification, shrinks just those directions: a noise-free window is solved exactly, a
   window of noise alone (free motion) shrinks to nearly zero force. On the simulated tissue
-  (seed 0) it takes NIMA's error in motion with contact from 0.106 N to 0.062 N against the
-  true force, and the share of windows choosing N > 1 from 16 % to 44 %.
+  (seed 0, BIC) it takes NIMA's error in motion with contact from 0.101 N to 0.051 N against
+  the true force, and the share of windows choosing N > 1 from 21 % to 49 %.
 * **Sufficient statistics.** Gram matrix Σφφᵀ, Σφf and Σf² per axis, updated by the newest
   sample and down-dated by the oldest: an update costs O(p²), p = 15. The order-N problem is the
   leading 3N×3N block of the N = 5 one. To bound rounding drift the statistics are rebuilt from
   the stored rows once per window length of updates (amortised O(p²) as well).
 * **Order selection.** The models are nested, so the window's own residual always prefers N = 5.
-  By default each order is fitted on the window without its newest ``holdout_s`` and scored by
-  its error on those newest samples, a forward prediction like the one the leader makes; the
-  lowest order within ``selection_tolerance`` of the best wins and is refitted on the whole
-  window. The Bayesian information criterion is the alternative. An order whose polynomial,
-  evaluated over the support the window saw, leaves the measured force range by more than that
-  range again (plus 0.5 N) is passed over: the fallback to a lower N before extrapolation
-  reaches the leader.
+  By default each order is scored by the Bayesian information criterion, n·ln(RSS/n) + 3N·ln n,
+  and the best wins. The alternative fits each order on the window without its newest
+  ``holdout_s`` and scores it by its error on those samples, a forward prediction like the one
+  the leader makes; the lowest order within ``selection_tolerance`` of the best wins and is
+  refitted on the whole window. With the ridge below, BIC renders slightly better on the
+  simulated tissue (MAE in motion with contact 0.072 N against 0.081 N, seed 0, no delay; also
+  at 50 ms and 300 ms delay and on seeds 1 and 2) and needs one solve instead of two. An order
+  whose polynomial, evaluated over the support the window saw, leaves the measured force range
+  by more than that range again (plus 0.5 N) is passed over: the fallback to a lower N before
+  extrapolation reaches the leader.
 * **Support.** The model carries the box of (u, u̇, ü) the window saw (always containing 0)
   and the range of force it measured; the leader clamps the basis into the box and the force
   into the range, so a degree-5 polynomial is never evaluated where it was not fitted.
@@ -212,7 +215,7 @@ class Selection(str, Enum):
 class IdentifyConfig:
     window_s: float = 0.3
     orders: tuple[int, ...] = (1, 2, 3, 4, 5)
-    selection: Selection = Selection.HOLDOUT
+    selection: Selection = Selection.BIC
     holdout_s: float = 0.06
     """Newest part of the window kept out of the fit to score each order (holdout selection)."""
     selection_tolerance: float = 0.02
