@@ -1,8 +1,26 @@
-"""A simulated tool–tissue contact: nonlinear viscoelastic tissue and a scripted manoeuvre.
+"""The simulated surgical scene: tissue, trocar, tool, sensor and arm, deterministic for a seed.
 
-Deterministic for a seed. The tissue is Hunt–Crossley along the surface normal (z) with an
-indentation-dependent shear stiffness along x and y, so both the normal and the lateral forces
-are nonlinear in the motion, which is what NIMA's higher orders are for.
+The tissue is Hunt–Crossley along the surface normal (z) with an indentation-dependent shear
+stiffness along x and y, so both the normal and the lateral forces are nonlinear in the motion,
+which is what NIMA's higher orders are for. ``SurgicalWorld`` puts it under a tool that enters
+the body through a trocar (the remote centre of motion): trocar friction along and across the
+shaft, the weight of tool and adapter hanging on the sensor at the shaft's orientation, a
+grasped peg, and an arm that tracks commands with a lag. ``synthesize`` is the open-loop
+recording of ``nima synth``.
+
+Parameter sources (each world draws its true values within ``spread`` of these nominal ones, so
+a compensation that uses the nominal values is realistically wrong):
+
+* tissue: k = 6000 N/m^1.5, n = 1.5 gives 2.1 N at 5 mm, within the 1–5 N range reported for
+  indenting porcine liver and kidney by a few millimetres; Hunt–Crossley damping 8 s/m;
+* trocar: friction of the order of a newton is reported for laparoscopic trocar seals (van den
+  Dobbelsteen et al., Surg. Endosc. 2007); here 0.5 N Coulomb + 3 N·s/m along the shaft,
+  0.15 N + 1 N·s/m across it;
+* tool: 0.8 kg hang on the sensor (instrument, adapter and four Dynamixel XM430 servos of about
+  82 g each);
+* sensor: white noise 0.03 N per axis and a strain-gauge offset of up to ±2 N per axis, a
+  Bota SensONE-class sensor at 2 kHz;
+* peg: an FLS peg-transfer object of 2 g.
 
 The scripted manoeuvre follows the thesis' peg-transfer phases, with one phase added to
 measure what the velocity gate costs:
@@ -20,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 PHASES = ("free", "contact", "hold", "released")
+GRAVITY_M_S2 = np.array([0.0, 0.0, -9.81])
 
 
 @dataclass(frozen=True)
@@ -133,3 +152,135 @@ def synthesize(seed: int = 0, rate_hz: float = 2000.0, noise_n: float = 0.03,
     measured = true + rng.normal(0.0, noise_n, size=true.shape)
     held = (phase != 3).astype(int)
     return Recording(t, pos, measured, true, held, phase)
+
+
+# --------------------------------------------------------------------------- the closed-loop scene
+
+
+@dataclass(frozen=True)
+class TrocarFriction:
+    """Friction of the trocar on the shaft: Coulomb (smoothed) + viscous, along and across."""
+
+    coulomb_axial_n: float = 0.5
+    viscous_axial_n_s_m: float = 3.0
+    coulomb_lateral_n: float = 0.15
+    viscous_lateral_n_s_m: float = 1.0
+    smoothing_m_s: float = 1e-3
+    """Speed over which the Coulomb term builds up (tanh), so friction is continuous at rest."""
+
+    def force(self, shaft_axis: np.ndarray, tip_vel_m_s: np.ndarray) -> np.ndarray:
+        """Force of the trocar on the tool [N], opposing the shaft's motion through it."""
+        axial_speed = float(np.dot(tip_vel_m_s, shaft_axis))
+        lateral = tip_vel_m_s - axial_speed * shaft_axis
+        lateral_speed = float(np.linalg.norm(lateral))
+        f_axial = -(self.coulomb_axial_n * np.tanh(axial_speed / self.smoothing_m_s) + self.viscous_axial_n_s_m * axial_speed)
+        f_lateral = np.zeros(3)
+        if lateral_speed > 0.0:
+            direction = lateral / lateral_speed
+            f_lateral = -(self.coulomb_lateral_n * np.tanh(lateral_speed / self.smoothing_m_s)
+                          + self.viscous_lateral_n_s_m * lateral_speed) * direction
+        return f_axial * shaft_axis + f_lateral
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    rcm_m: tuple[float, float, float] = (0.0, 0.0, 0.12)
+    """The trocar, 12 cm above the tissue surface (z = 0)."""
+    home_tip_m: tuple[float, float, float] = (0.0, 0.0, 0.010)
+    """Where the tip is when the leader's handle is at the centre of its workspace."""
+    tissue: HuntCrossleyTissue = HuntCrossleyTissue()
+    trocar: TrocarFriction = TrocarFriction()
+    tool_mass_kg: float = 0.8
+    peg_mass_kg: float = 0.002
+    noise_n: float = 0.03
+    bias_max_n: float = 2.0
+    spread: float = 0.1
+    """True tissue, trocar and tool parameters lie within ± this fraction of the nominal ones."""
+    rate_hz: float = 2000.0
+
+
+def _perturbed(value, rng: np.random.Generator, spread: float):
+    return value * (1.0 + rng.uniform(-spread, spread))
+
+
+class SurgicalWorld:
+    """Tool, trocar, tissue, peg, sensor and arm. ``step`` advances physics by one sensor period.
+
+    Forces on the tool, in the world frame: the tissue's reaction at the tip (plus a grasped
+    peg's weight), the trocar's friction, and gravity on the tool. The sensor between arm and
+    tool reads their sum (what the arm holds up), in its own frame, plus offset and noise.
+    """
+
+    def __init__(self, config: WorldConfig | None = None, seed: int = 0) -> None:
+        from follower.robot.sim import SimRobot, SimRobotConfig
+        from follower.sensors.sim import SimForceSensor
+
+        self.config = config or WorldConfig()
+        cfg = self.config
+        rng = np.random.default_rng(seed)
+        t = cfg.tissue
+        self.tissue = HuntCrossleyTissue(
+            stiffness_n_m=_perturbed(t.stiffness_n_m, rng, cfg.spread), exponent=t.exponent,
+            damping_s_m=_perturbed(t.damping_s_m, rng, cfg.spread), shear_n_m2=_perturbed(t.shear_n_m2, rng, cfg.spread),
+            shear_damping_n_s_m2=_perturbed(t.shear_damping_n_s_m2, rng, cfg.spread), surface_z_m=t.surface_z_m)
+        f = cfg.trocar
+        self.trocar = TrocarFriction(
+            coulomb_axial_n=_perturbed(f.coulomb_axial_n, rng, cfg.spread),
+            viscous_axial_n_s_m=_perturbed(f.viscous_axial_n_s_m, rng, cfg.spread),
+            coulomb_lateral_n=_perturbed(f.coulomb_lateral_n, rng, cfg.spread),
+            viscous_lateral_n_s_m=_perturbed(f.viscous_lateral_n_s_m, rng, cfg.spread),
+            smoothing_m_s=f.smoothing_m_s)
+        self.tool_mass_kg = _perturbed(cfg.tool_mass_kg, rng, cfg.spread)
+        self.rcm_m = np.array(cfg.rcm_m, dtype=float)
+        self.home_tip_m = np.array(cfg.home_tip_m, dtype=float)
+        self.robot = SimRobot(SimRobotConfig(), self.home_tip_m)
+        self.sensor = SimForceSensor(cfg.noise_n, rng.uniform(-cfg.bias_max_n, cfg.bias_max_n, 3), rng)
+        self.dt_s = 1.0 / cfg.rate_hz
+        self.t_s = 0.0
+        self.grasped = False
+        self._anchor_xy = self.home_tip_m[:2].copy()
+        self._inside = False
+        self.tip_force_n = np.zeros(3)
+        """True force on the tip: tissue reaction plus the grasped peg's weight."""
+        self.trocar_force_n = np.zeros(3)
+
+    def shaft_axis(self) -> np.ndarray:
+        """Unit vector along the shaft from the tip out through the trocar."""
+        d = self.rcm_m - self.robot.tip_pos_m
+        return d / np.linalg.norm(d)
+
+    def sensor_rotation(self) -> np.ndarray:
+        from shared.geometry import frame_with_z_axis
+
+        return frame_with_z_axis(self.shaft_axis())
+
+    def command_tip(self, target_m: np.ndarray | None) -> None:
+        self.robot.command(target_m)
+
+    def step(self) -> None:
+        self.robot.step(self.dt_s)
+        self.t_s += self.dt_s
+        pos, vel = self.robot.tip_pos_m, self.robot.tip_vel_m_s
+        below = pos[2] < self.tissue.surface_z_m
+        if below and not self._inside:
+            self._anchor_xy = pos[:2].copy()
+        self._inside = below
+        tip = self.tissue.force(pos, vel, self._anchor_xy)
+        if self.grasped:
+            tip = tip + self.config.peg_mass_kg * GRAVITY_M_S2
+        self.tip_force_n = tip
+        self.trocar_force_n = self.trocar.force(-self.shaft_axis(), vel)
+
+    def load_on_sensor_n(self) -> np.ndarray:
+        """What the arm holds up, world frame: tip and trocar forces plus the tool's weight."""
+        return self.tip_force_n + self.trocar_force_n + self.tool_mass_kg * GRAVITY_M_S2
+
+    def read_sensor(self):
+        """One sensor sample: (force in the sensor frame [N], the arm's state)."""
+        from follower.robot.sim import RobotState
+        from shared.geometry import quat_from_matrix
+
+        rot = self.sensor_rotation()
+        raw = self.sensor.read(self.load_on_sensor_n(), rot)
+        state = RobotState(self.t_s, self.robot.tip_pos_m.copy(), self.robot.tip_vel_m_s.copy(), quat_from_matrix(rot))
+        return raw, state

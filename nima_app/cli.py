@@ -4,6 +4,7 @@ Subcommands:
   identify   NIMA offline on a CSV recording, as the follower and the leader would run it
   synth      write a recording of the simulated tissue (known nonlinear impedance)
   demo       synthesise a recording and compare NIMA, IMA and the two gates on it
+  eval       NIMA vs IMA vs DFR in the closed-loop lab at several delays (the thesis' comparison)
 """
 
 from __future__ import annotations
@@ -172,6 +173,39 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(Path(args.out), seed=args.seed, delay_s=args.delay_s)
 
 
+def parse_delays(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"delays must look like 0,0.05,0.3,1.0, got {text!r}") from None
+    if not values or any(not (v >= 0 and np.isfinite(v)) for v in values):
+        raise argparse.ArgumentTypeError(f"delays must be finite and >= 0, got {text!r}")
+    return values
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from nima_app.evaluate import METHODS, format_table, run_eval, write_json, write_plots
+
+    total = len(args.delays) * len(METHODS)
+    with tqdm(total=total, desc="eval", unit="run", disable=None, leave=False) as bar:
+        report, series = run_eval(args.scenario, args.seed, args.delays, jobs=args.jobs, keep_series=bool(args.plots),
+                                  progress=lambda done, _total: bar.update(done - bar.n))
+    print(format_table(report))
+    try:
+        if args.json:
+            write_json(args.json, report)
+            print(f"wrote {args.json}")
+        if args.plots:
+            for path in write_plots(args.plots, report, series, args.scenario):
+                print(f"wrote {path}")
+    except OSError as exc:
+        print(f"nima eval: error: cannot write output: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nima", description="NIMA teleoperation: force feedback by nonlinear impedance matching.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -195,6 +229,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-n", type=_non_negative, default=0.03, help="sensor noise SD per axis [N] (default 0.03)")
     p.add_argument("--rate-hz", type=_positive, default=2000.0, help="sensor rate [Hz] (default 2000, the Bota SensONE's)")
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("eval", help="NIMA vs IMA vs DFR in the closed-loop lab, at several delays",
+                       description="Runs the scenario in the in-process lab (simulated world, operator hand, links) for NIMA, IMA "
+                                   "and DFR at each round-trip delay; prints a table of errors per phase (rendered force against "
+                                   "the force measured for the same motion, and against the noise-free tip force), peak force, "
+                                   "nonlinear share, kick-back after release and stability.")
+    p.add_argument("--scenario", default="peg-transfer", choices=("peg-transfer",))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--delays", type=parse_delays, default=(0.0, 0.05, 0.3, 1.0), help="round-trip delays [s] (default 0,0.05,0.3,1.0)")
+    p.add_argument("--json", help="write the results to this file")
+    p.add_argument("--plots", help="write forces.png, error_histograms.png and orders.png into this folder")
+    p.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2)")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("demo", help="NIMA vs IMA, presence vs velocity gate, on the simulated tissue",
                        description="Synthesises a recording, runs NIMA and IMA with both gates, prints a table per phase and "

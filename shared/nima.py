@@ -681,6 +681,13 @@ class Identifier:
 # --------------------------------------------------------------------------- rendering
 
 
+class FeedbackMethod(str, Enum):
+    NIMA = "nima"
+    """Identify the impedance, send its parameters, render locally (IMA: orders (1,))."""
+    DFR = "dfr"
+    """Direct force reflection, the baseline: send the measured tip force, render it."""
+
+
 class Gate(str, Enum):
     VELOCITY = "velocity"
     PRESENCE = "presence"

@@ -1,0 +1,157 @@
+"""The follower's work per sensor sample, as a step function with no I/O.
+
+sensor sample → offset/gravity/friction removal → tip force → NIMA identification → impedance
+message (every 1/``publish_hz``); motion messages from the leader → the arm's target. The Zenoh
+service and the in-process lab run this same object: what the lab measures is what the
+service does. Messages go out as (kind, encoded bytes) pairs for the caller to publish.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from shared import protocol
+from shared.motion import MotionConfig, MotionTracker
+from shared.nima import FeedbackMethod, IdentifyConfig, Identifier, ImpedanceModel
+
+
+class MotionSource(str, Enum):
+    """What the force is identified against.
+
+    ``command`` (default, the thesis' wording): the leader's motion commands as they arrive.
+    The model then maps the leader's own motion to the force it will meet, the arm's tracking
+    lag included, which is exactly what the leader renders it against: in the lab (peg transfer,
+    no delay) NIMA's contact MAE is 0.094 N this way against 0.144 N with ``robot``, where the
+    arm's ~40 ms lag separates the identified motion from the rendered one.
+    ``robot``: the arm's measured tip motion, expressed in the leader frame.
+    """
+
+    ROBOT = "robot"
+    COMMAND = "command"
+
+
+@dataclass(frozen=True)
+class FollowerConfig:
+    method: FeedbackMethod = FeedbackMethod.NIMA
+    identify: IdentifyConfig = field(default_factory=IdentifyConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    motion_source: MotionSource = MotionSource.COMMAND
+    publish_hz: float = 100.0
+    force_hz: float = 1000.0
+    """Rate of the measured-force stream (DFR)."""
+    stale_command_s: float = 0.1
+    """Motion commands older than this make the arm hold where it is."""
+    tare_s: float = 0.2
+    """Start-up time at rest, out of contact, used to tare the sensor."""
+    home_tip_m: tuple[float, float, float] = (0.0, 0.0, 0.010)
+    """Tip position for the leader's workspace centre: tip = home + leader position."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "method", FeedbackMethod(self.method))
+        object.__setattr__(self, "motion_source", MotionSource(self.motion_source))
+        for name in ("publish_hz", "force_hz", "stale_command_s", "tare_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0")
+
+
+@dataclass
+class FollowerCounters:
+    samples: int = 0
+    models: int = 0
+    forces: int = 0
+
+
+class FollowerPipeline:
+    def __init__(self, config: FollowerConfig, extractor) -> None:
+        self.config = config
+        self.extractor = extractor
+        self.home_tip_m = np.array(config.home_tip_m, dtype=float)
+        self.identifier = Identifier(config.identify, config.motion.definition, config.motion.increment_s)
+        self._robot_motion = MotionTracker(config.motion)
+        self._command_motion = MotionTracker(config.motion)
+        self._motion_filter = protocol.SequenceFilter()
+        self._command: protocol.MotionMsg | None = None
+        self._command_t_s = -np.inf
+        self._t0: float | None = None
+        self._pending: list[tuple[float, np.ndarray, np.ndarray]] = []
+        self._next_model_s = 0.0
+        self._next_force_s = 0.0
+        self._model_seq = 0
+        self._force_seq = 0
+        self.tip_force_n = np.zeros(3)
+        self.last_model: ImpedanceModel | None = None
+        self.counters = FollowerCounters()
+
+    # -- inputs
+
+    def on_motion(self, t_s: float, data: bytes) -> None:
+        msg = self._motion_filter.receive(data, protocol.MotionMsg)
+        if msg is None:
+            return
+        self._command, self._command_t_s = msg, t_s
+        self._command_motion.update(t_s, np.array(msg.pos_m))
+
+    @property
+    def motion_filter(self) -> protocol.SequenceFilter:
+        return self._motion_filter
+
+    def robot_target(self, t_s: float) -> np.ndarray | None:
+        """Tip target in the world frame, or None: hold (no command yet, stale, or clutched)."""
+        cmd = self._command
+        if cmd is None or cmd.clutch or t_s - self._command_t_s > self.config.stale_command_s:
+            return None
+        return self.home_tip_m + np.array(cmd.pos_m)
+
+    @property
+    def grip(self) -> float:
+        return 0.0 if self._command is None else self._command.grip
+
+    # -- the sample
+
+    def step(self, t_s: float, raw_force_n: np.ndarray, robot) -> list[tuple[str, bytes]]:
+        """One sensor sample with the arm's state; returns the messages to publish."""
+        cfg = self.config
+        if self._t0 is None:
+            self._t0 = t_s
+            self._next_model_s = self._next_force_s = t_s
+        self.counters.samples += 1
+        if not self.extractor.tared:
+            self.extractor.add_tare_sample(raw_force_n, robot.quat_wxyz)
+            if t_s - self._t0 >= cfg.tare_s:
+                self.extractor.finish_tare()
+            return []
+        self.tip_force_n = self.extractor.extract(raw_force_n, robot.quat_wxyz, robot.tip_vel_m_s)
+        self._robot_motion.update(t_s, robot.tip_pos_m - self.home_tip_m)
+        out: list[tuple[str, bytes]] = []
+        if cfg.method is FeedbackMethod.DFR:
+            if t_s >= self._next_force_s:
+                self._next_force_s += 1.0 / cfg.force_hz * max(1, int((t_s - self._next_force_s) * cfg.force_hz) + 1)
+                msg = protocol.ForceMsg(seq=self._force_seq, stamp_ns=_ns(t_s), force_n=np.clip(self.tip_force_n, -protocol.MAX_FORCE_N, protocol.MAX_FORCE_N))
+                self._force_seq += 1
+                self.counters.forces += 1
+                out.append(("force", protocol.encode(msg)))
+            return out
+        tracker = self._robot_motion if cfg.motion_source is MotionSource.ROBOT else self._command_motion
+        self._pending.append((t_s, tracker.unanchored_basis(), self.tip_force_n.copy()))
+        if t_s >= self._next_model_s:
+            self._next_model_s += 1.0 / cfg.publish_hz * max(1, int((t_s - self._next_model_s) * cfg.publish_hz) + 1)
+            out.append(("impedance", self._publish_model(t_s)))
+        return out
+
+    def _publish_model(self, t_s: float) -> bytes:
+        t, motion, force = zip(*self._pending)
+        self._pending.clear()
+        self.identifier.add_batch(np.array(t), np.array(motion), np.array(force))
+        model, _ = self.identifier.identify()
+        self.last_model = model
+        msg = protocol.impedance_msg(model, seq=self._model_seq, stamp_ns=_ns(t_s), window_end_ns=_ns(model.window_end_s))
+        self._model_seq += 1
+        self.counters.models += 1
+        return protocol.encode(msg)
+
+
+def _ns(t_s: float) -> int:
+    return max(int(round(t_s * 1e9)), 0)

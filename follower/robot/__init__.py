@@ -1,0 +1,1 @@
+"""The follower arm: simulated (and, by configuration, real) robots that carry the instrument."""

@@ -1,0 +1,122 @@
+"""What every leader device offers: connect, read, command, close, and a force guard.
+
+The shape follows lerobot's teleoperators and CHAI3D's device layer: the device reports its
+state and applies a force, nothing more. What force to render is the renderer's business
+(``shared.nima.ForceRenderer``); this module only makes sure that whatever reaches the motors
+is finite and within the device's rating.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Protocol, Self, runtime_checkable
+
+import numpy as np
+
+QUAT_NORM_TOLERANCE = 1e-6
+"""How far |q| may be from 1: SDK quaternions come from rotation matrices in float64."""
+
+
+def _read_only(value: np.ndarray, shape: tuple[int, ...], name: str) -> np.ndarray:
+    array = np.array(value, dtype=float)  # a copy, so the caller's buffer can change freely
+    if array.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite, got {array}")
+    array.flags.writeable = False  # the state is a snapshot: frozen all the way down
+    return array
+
+
+@dataclass(frozen=True)
+class DeviceState:
+    """One reading of the handle, in the device's base frame (SI units)."""
+
+    t_s: float
+    """Device clock at the reading."""
+    pos_m: np.ndarray
+    """Handle position (3,)."""
+    vel_m_s: np.ndarray
+    """Handle linear velocity (3,)."""
+    quat_wxyz: np.ndarray
+    """Handle orientation as a unit quaternion (4,), scalar first."""
+    grip: float
+    """Gripper closure, 0 (open) to 1 (closed)."""
+    held: bool
+    """The operator's hand is on the handle (deadman / presence sensor). The renderer's
+    presence gate renders nothing when this is False."""
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.t_s):
+            raise ValueError(f"t_s must be finite, got {self.t_s}")
+        object.__setattr__(self, "pos_m", _read_only(self.pos_m, (3,), "pos_m"))
+        object.__setattr__(self, "vel_m_s", _read_only(self.vel_m_s, (3,), "vel_m_s"))
+        quat = _read_only(self.quat_wxyz, (4,), "quat_wxyz")
+        if abs(float(np.linalg.norm(quat)) - 1.0) > QUAT_NORM_TOLERANCE:
+            raise ValueError(f"quat_wxyz must be a unit quaternion, got |q| = {np.linalg.norm(quat)}")
+        object.__setattr__(self, "quat_wxyz", quat)
+        if not 0.0 <= self.grip <= 1.0:
+            raise ValueError(f"grip must be in [0, 1], got {self.grip}")
+        object.__setattr__(self, "held", bool(self.held))
+
+
+@runtime_checkable
+class HapticDevice(Protocol):
+    """A handle the leader reads and pushes on, once per haptic tick.
+
+    ``command`` holds the force until the next call (zero-order hold); ``close`` leaves the
+    device applying no force. ``isinstance`` checks only that the members exist.
+    """
+
+    max_force_n: float
+    """Largest force [N] the device applies; ``command`` clamps to it."""
+
+    def connect(self) -> None: ...
+
+    def read(self) -> DeviceState: ...
+
+    def command(self, force_n: np.ndarray) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class DeviceBase:
+    """Makes a device a context manager: ``with Device(cfg) as dev:`` connects, and closes
+    (zero force) however the block ends, the ``finally:`` every loop needs."""
+
+    def connect(self) -> None:  # pragma: no cover - every device overrides it
+        raise NotImplementedError
+
+    def close(self) -> None:  # pragma: no cover - every device overrides it
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def safe_force(force_n: np.ndarray, max_force_n: float) -> np.ndarray:
+    """The force a device may apply: |f| ≤ ``max_force_n`` with the direction kept; zero if
+    any component is not finite.
+
+    The renderer limits its output too; this is the last guard before the motors, so that a
+    bug upstream (a NaN from a bad model, a sign slip) cannot exceed the device's rating.
+    """
+    if not (max_force_n >= 0.0 and math.isfinite(max_force_n)):
+        raise ValueError(f"max_force_n must be finite and >= 0, got {max_force_n}")
+    force = np.array(force_n, dtype=float)
+    if force.shape != (3,):
+        raise ValueError(f"force_n must have shape (3,), got {force.shape}")
+    if not np.all(np.isfinite(force)):
+        return np.zeros(3)
+    norm = math.hypot(*force.tolist())  # no overflow for huge finite components, unlike sqrt(f·f)
+    return force * (max_force_n / norm) if norm > max_force_n else force

@@ -1,0 +1,135 @@
+"""The in-process lab: follower and leader pipelines on the simulated world, joined by links.
+
+One process, one clock. Every 0.5 ms the world advances and the sensor is sampled (2 kHz);
+every 1 ms the leader reads its device, renders and sends a motion message (1 kHz), and the
+device's physics advance. Messages cross ``SimLink``s in both directions as encoded bytes, so
+the lab runs exactly the objects and the wire the Zenoh services run. The hand that holds the
+handle is a mass–spring–damper following the scenario's intended path: rendered force pushes
+it, the loop is closed, and stability is measured, not assumed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from follower.pipeline import FollowerConfig, FollowerPipeline
+from follower.tip_force import NominalCompensation
+from follower.world import SurgicalWorld, WorldConfig
+from leader.devices.sim import HandConfig, SimDeviceConfig, SimHapticDevice, SimOperatorHand
+from leader.pipeline import LeaderConfig, LeaderPipeline
+from nima_app.link import LinkConfig, SimLink
+from nima_app.scenario import PegTransfer
+from shared.nima import FeedbackMethod, IdentifyConfig, RenderConfig
+
+
+@dataclass(frozen=True)
+class LabConfig:
+    method: str = "nima"
+    """'nima', 'ima' (NIMA with orders (1,)) or 'dfr'."""
+    delay_s: float = 0.0
+    """One-way delay of each link."""
+    jitter_s: float = 0.0
+    loss: float = 0.0
+    seed: int = 0
+    world: WorldConfig = field(default_factory=WorldConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    identify: IdentifyConfig = field(default_factory=IdentifyConfig)
+    device: SimDeviceConfig = field(default_factory=SimDeviceConfig)
+    hand: HandConfig = field(default_factory=HandConfig)
+
+    def __post_init__(self) -> None:
+        if self.method not in ("nima", "ima", "dfr"):
+            raise ValueError(f"method must be nima, ima or dfr, got {self.method!r}")
+
+
+@dataclass(frozen=True)
+class LabRun:
+    """Time series of one run. Leader series at 1 kHz, follower series at 2 kHz."""
+
+    config: LabConfig
+    leader_t_s: np.ndarray
+    rendered_n: np.ndarray
+    handle_pos_m: np.ndarray
+    held: np.ndarray
+    follower_t_s: np.ndarray
+    measured_n: np.ndarray
+    """The follower's tip-force estimate (what DFR sends: the thesis' ground truth)."""
+    true_n: np.ndarray
+    """The noise-free tip force of the world."""
+    tip_pos_m: np.ndarray
+    window_t_s: np.ndarray
+    window_orders: np.ndarray
+    counters: dict
+
+
+def follower_config(config: LabConfig) -> FollowerConfig:
+    method = FeedbackMethod.DFR if config.method == "dfr" else FeedbackMethod.NIMA
+    identify = replace(config.identify, orders=(1,)) if config.method == "ima" else config.identify
+    return FollowerConfig(method=method, identify=identify, home_tip_m=config.world.home_tip_m)
+
+
+def run_lab(config: LabConfig, scenario: PegTransfer | None = None,
+            progress: Callable[[float], None] | None = None) -> LabRun:
+    scenario = scenario or PegTransfer()
+    world = SurgicalWorld(config.world, seed=config.seed)
+    follower = FollowerPipeline(follower_config(config), NominalCompensation(config.world.tool_mass_kg, config.world.trocar))
+    method = FeedbackMethod.DFR if config.method == "dfr" else FeedbackMethod.NIMA
+    leader = LeaderPipeline(LeaderConfig(method=method, render=config.render))
+    device = SimHapticDevice(config.device, SimOperatorHand(config.hand, scenario.path))
+    link = LinkConfig(config.delay_s, config.jitter_s, config.loss)
+    to_leader, to_follower = SimLink(link, seed=config.seed + 1), SimLink(link, seed=config.seed + 2)
+
+    n_world = int(round(scenario.duration_s * config.world.rate_hz))
+    per_leader_tick = int(round(config.world.rate_hz / config.device.rate_hz))
+    leader_dt = 1.0 / config.device.rate_hz
+    lt, rendered, handle, held = [], [], [], []
+    ft = np.empty(n_world)
+    measured = np.empty((n_world, 3))
+    true = np.empty((n_world, 3))
+    tip = np.empty((n_world, 3))
+    orders: list[tuple[int, int, int]] = []
+    order_t: list[float] = []
+    device.connect()
+    try:
+        for k in range(n_world):
+            world.step()
+            t = world.t_s
+            for _, payload in to_follower.receive(t):
+                follower.on_motion(t, payload)
+            world.command_tip(follower.robot_target(t))
+            world.grasped = follower.grip > 0.5
+            raw, robot = world.read_sensor()
+            for kind, payload in follower.step(t, raw, robot):
+                to_leader.send(t, kind, payload)
+                if kind == "impedance":
+                    orders.append(follower.last_model.orders)
+                    order_t.append(t)
+            ft[k], measured[k], true[k], tip[k] = t, follower.tip_force_n, world.tip_force_n, robot.tip_pos_m
+            if k % per_leader_tick == per_leader_tick - 1:
+                for kind, payload in to_leader.receive(t):
+                    (leader.on_impedance if kind == "impedance" else leader.on_force)(t, payload)
+                state = replace(device.read(), grip=scenario.grip(t))
+                force, motion = leader.step(t, state)
+                device.command(force)
+                to_follower.send(t, "motion", motion)
+                device.step(leader_dt)
+                lt.append(t)
+                rendered.append(force)
+                handle.append(device.true_pos_m)
+                held.append(state.held)
+                if progress is not None and len(lt) % 500 == 0:
+                    progress(t / scenario.duration_s)
+    finally:
+        device.close()
+    counters = {
+        "to_leader": {"sent": to_leader.sent, "lost": to_leader.lost, "bytes": to_leader.bytes_sent},
+        "to_follower": {"sent": to_follower.sent, "lost": to_follower.lost, "bytes": to_follower.bytes_sent},
+        "leader_invalid": leader.impedance_filter.invalid + leader.force_filter.invalid,
+        "leader_dropped": leader.impedance_filter.dropped_out_of_order + leader.force_filter.dropped_out_of_order,
+        "follower_invalid": follower.motion_filter.invalid,
+    }
+    return LabRun(config, np.array(lt), np.array(rendered), np.array(handle), np.array(held), ft, measured, true, tip,
+                  np.array(order_t), np.array(orders, dtype=int).reshape(-1, 3), counters)

@@ -1,0 +1,110 @@
+"""The FLS peg-transfer task of the thesis as an operator's intended hand motion.
+
+Leader frame: metres, z up, origin at the workspace centre; the tip sits 10 mm above the tissue
+when the handle is there (``WorldConfig.home_tip_m``), so the tissue surface is at z = −10 mm.
+The hand's *intended* path is scripted; where the handle actually goes depends on the force
+rendered against the hand, so the loop is closed.
+
+Phases (thesis §2.3.3): ``free`` — motion without contact, towards the peg; ``contact`` —
+motion with contact: press on the peg's soft pad and grasp it, carry it to the second pole,
+press it down there and let go of the peg; ``released`` — contact without motion: the surgeon
+lets go of the handle while the tool still rests on the tissue.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+PHASES = ("free", "contact", "released")
+SURFACE_Z_M = -0.010
+
+
+def _smooth(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+
+
+@dataclass(frozen=True)
+class PegTransfer:
+    """Times in seconds; depths are the hand's intent below the surface (the reached depth is
+    less: the rendered force pushes back on the hand)."""
+
+    rest_s: float = 0.5
+    free_end_s: float = 2.0
+    carry_start_s: float = 4.5
+    carry_end_s: float = 5.3
+    release_s: float = 8.0
+    end_s: float = 10.0
+    grasp_s: float = 3.2
+    ungrasp_s: float = 7.2
+    transfer_x_m: float = 0.03
+    settle_s: float = 0.6
+    """The hand comes to rest in contact over this time before it lets go."""
+
+    @property
+    def duration_s(self) -> float:
+        return self.end_s
+
+    def phase(self, t_s: float) -> str:
+        if t_s < self.free_end_s:
+            return "free"
+        return "contact" if t_s < self.release_s else "released"
+
+    def phase_index(self, t_s: np.ndarray) -> np.ndarray:
+        t_s = np.asarray(t_s)
+        return np.where(t_s < self.free_end_s, 0, np.where(t_s < self.release_s, 1, 2))
+
+    def grip(self, t_s: float) -> float:
+        return 1.0 if self.grasp_s <= t_s < self.ungrasp_s else 0.0
+
+    def holding(self, t_s: float) -> bool:
+        return t_s < self.release_s
+
+    def position(self, t_s: float) -> np.ndarray:
+        """The intended handle position [m] at t."""
+        t = float(t_s)
+        p = np.zeros(3)
+        if t < self.rest_s:
+            return p
+        if t < self.free_end_s:  # sweep above the board, then come down over pole A
+            tf = t - self.rest_s
+            span = self.free_end_s - self.rest_s
+            fade = _smooth(tf / 0.4) * (1.0 - _smooth((tf - (span - 0.5)) / 0.5))
+            p[0] = 0.012 * np.sin(2 * np.pi * 0.8 * tf) * fade
+            p[1] = 0.008 * np.sin(2 * np.pi * 0.55 * tf) * fade
+            p[2] = SURFACE_Z_M * _smooth(tf / span)
+            return p
+        if t < self.carry_start_s:  # press on pad A and grasp
+            return self._press(t - self.free_end_s, x0=0.0, phase=0.0)
+        if t < self.carry_end_s:  # lift and carry to pole B, blending one pressing motion into the next
+            s = _smooth((t - self.carry_start_s) / (self.carry_end_s - self.carry_start_s))
+            start = self._press(t - self.free_end_s, x0=0.0, phase=0.0)
+            end = self._press(t - self.carry_end_s, x0=self.transfer_x_m, phase=1.3)
+            lift = np.array([0.0, 0.0, 0.012 * np.sin(np.pi * s) ** 2])
+            return (1 - s) * start + s * end + lift
+        # Press the peg down on pad B, then come to rest in contact before letting go.
+        stop_s, still_s = self.release_s - self.settle_s, self.release_s - 0.1
+        w = _smooth((t - stop_s) / (still_s - stop_s))
+        moving = self._press(min(t, self.release_s) - self.carry_end_s, x0=self.transfer_x_m, phase=1.3)
+        resting = self._press(stop_s - self.carry_end_s, x0=self.transfer_x_m, phase=1.3)
+        return (1 - w) * moving + w * resting
+
+    def _press(self, tc: float, x0: float, phase: float) -> np.ndarray:
+        ramp = _smooth(tc / 0.5)  # zero before the press starts (tc < 0)
+        depth = 0.003 + ramp * (0.007 + 0.004 * np.sin(2 * np.pi * 0.9 * tc + phase) + 0.0015 * np.sin(2 * np.pi * 2.1 * tc))
+        return np.array([
+            x0 + ramp * 0.004 * np.sin(2 * np.pi * 0.6 * tc + phase),
+            ramp * 0.003 * np.sin(2 * np.pi * 0.45 * tc + 1.0 + phase),
+            SURFACE_Z_M + 0.003 - depth,
+        ])
+
+    def path(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        """(position, velocity, acceleration, holding) for the simulated hand."""
+        h = 1e-4
+        p0, p1, p2 = self.position(t_s - h), self.position(t_s), self.position(t_s + h)
+        return p1, (p2 - p0) / (2 * h), (p2 - 2 * p1 + p0) / (h * h), self.holding(t_s)
+
+
+SCENARIOS = {"peg-transfer": PegTransfer}
