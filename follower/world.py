@@ -237,6 +237,7 @@ class SurgicalWorld:
         self.sensor = SimForceSensor(cfg.noise_n, rng.uniform(-cfg.bias_max_n, cfg.bias_max_n, 3), rng)
         self.dt_s = 1.0 / cfg.rate_hz
         self.t_s = 0.0
+        self._steps = 0
         self.grasped = False
         self._anchor_xy = self.home_tip_m[:2].copy()
         self._inside = False
@@ -259,7 +260,8 @@ class SurgicalWorld:
 
     def step(self) -> None:
         self.robot.step(self.dt_s)
-        self.t_s += self.dt_s
+        self._steps += 1
+        self.t_s = self._steps * self.dt_s  # not a running sum: no drift against scenario times
         pos, vel = self.robot.tip_pos_m, self.robot.tip_vel_m_s
         below = pos[2] < self.tissue.surface_z_m
         if below and not self._inside:

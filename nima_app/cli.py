@@ -191,7 +191,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     total = len(args.delays) * len(METHODS)
     with tqdm(total=total, desc="eval", unit="run", disable=None, leave=False) as bar:
         report, series = run_eval(args.scenario, args.seed, args.delays, jobs=args.jobs, keep_series=bool(args.plots),
-                                  progress=lambda done, _total: bar.update(done - bar.n))
+                                  progress=lambda done, _total: bar.update(done - bar.n), noise_n=args.noise_n)
     print(format_table(report))
     try:
         if args.json:
@@ -240,6 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delays", type=parse_delays, default=(0.0, 0.05, 0.3, 1.0), help="round-trip delays [s] (default 0,0.05,0.3,1.0)")
     p.add_argument("--json", help="write the results to this file")
     p.add_argument("--plots", help="write forces.png, error_histograms.png and orders.png into this folder")
+    p.add_argument("--noise-n", type=_non_negative, default=0.03,
+                   help="sensor noise SD per axis [N] (default 0.03, a Bota SensONE-class sensor)")
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2)")
     p.set_defaults(func=cmd_eval)
 

@@ -15,11 +15,13 @@ from __future__ import annotations
 import json
 import math
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from follower.world import WorldConfig
 from nima_app.lab import LabConfig, LabRun, run_lab
 from nima_app.metrics import KICKBACK_LEVEL_N
 from nima_app.scenario import PHASES, SCENARIOS
@@ -90,9 +92,10 @@ def summarize_run(run: LabRun, scenario, round_trip_s: float) -> dict:
 
 
 def _job(args: tuple) -> tuple[dict, dict]:
-    scenario_name, seed, method, round_trip_s, keep = args
+    scenario_name, seed, method, round_trip_s, keep, noise_n = args
     scenario = SCENARIOS[scenario_name]()
-    run = run_lab(LabConfig(method=method, delay_s=round_trip_s / 2, seed=seed), scenario)
+    config = LabConfig(method=method, delay_s=round_trip_s / 2, seed=seed, world=replace(WorldConfig(), noise_n=noise_n))
+    run = run_lab(config, scenario)
     series = {}
     if keep:
         series = {"t_s": run.leader_t_s, "rendered_n": run.rendered_n,
@@ -104,11 +107,12 @@ def _job(args: tuple) -> tuple[dict, dict]:
 
 def run_eval(scenario: str = "peg-transfer", seed: int = 0, delays_s: tuple[float, ...] = (0.0, 0.05, 0.3, 1.0),
              methods: tuple[str, ...] = METHODS, jobs: int = 2, keep_series: bool = False,
-             progress: Callable[[int, int], None] | None = None) -> tuple[dict, dict]:
+             progress: Callable[[int, int], None] | None = None, noise_n: float | None = None) -> tuple[dict, dict]:
     """Every method at every delay; returns (report, series keyed by (method, delay))."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
-    work = [(scenario, seed, m, d, keep_series) for d in delays_s for m in methods]
+    noise_n = WorldConfig().noise_n if noise_n is None else float(noise_n)
+    work = [(scenario, seed, m, d, keep_series, noise_n) for d in delays_s for m in methods]
     results: list[dict] = [None] * len(work)  # type: ignore[list-item]
     series: dict = {}
     if jobs > 1:
@@ -125,12 +129,11 @@ def run_eval(scenario: str = "peg-transfer", seed: int = 0, delays_s: tuple[floa
             series[(w[2], w[3])] = s
             if progress:
                 progress(i + 1, len(work))
-    world = LabConfig().world
     report = {
         "scenario": scenario,
         "seed": seed,
-        "noise_n": world.noise_n,
-        "noise_floor_mae_n": world.noise_n * math.sqrt(8.0 / math.pi),
+        "noise_n": noise_n,
+        "noise_floor_mae_n": noise_n * math.sqrt(8.0 / math.pi),
         "delays": "round trip; each direction gets half",
         "results": results,
     }

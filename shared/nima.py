@@ -25,9 +25,10 @@ Choices the thesis leaves open, made here:
   wins). A ridge on the equilibrated equations, λ = ``ridge_scale`` × (residual of the
   order-5 fit / Σf²) per axis, an empirical noise-to-signal ratio taken from the previous
   identification, shrinks just those directions: a noise-free window is solved exactly, a
-  window of noise alone (free motion) shrinks to nearly zero force. On the simulated tissue
-  (seed 0, BIC) it takes NIMA's error in motion with contact from 0.101 N to 0.051 N against
-  the true force, and the share of windows choosing N > 1 from 21 % to 49 %.
+  window of noise alone (free motion) shrinks to nearly zero force. ``ridge_scale`` = 0.03 was
+  chosen on seed 1 of both the offline recording and the closed-loop lab; on seed 0 of the
+  recording it takes NIMA's error in motion with contact from 0.101 N to 0.040 N against the
+  true force, and the share of windows choosing N > 1 from 21 % to 49 %.
 * **Sufficient statistics.** Gram matrix Σφφᵀ, Σφf and Σf² per axis, updated by the newest
   sample and down-dated by the oldest: an update costs O(p²), p = 15. The order-N problem is the
   leading 3N×3N block of the N = 5 one. To bound rounding drift the statistics are rebuilt from
@@ -37,9 +38,9 @@ Choices the thesis leaves open, made here:
   and the best wins. The alternative fits each order on the window without its newest
   ``holdout_s`` and scores it by its error on those samples, a forward prediction like the one
   the leader makes; the lowest order within ``selection_tolerance`` of the best wins and is
-  refitted on the whole window. With the ridge below, BIC renders slightly better on the
-  simulated tissue (MAE in motion with contact 0.072 N against 0.081 N, seed 0, no delay; also
-  at 50 ms and 300 ms delay and on seeds 1 and 2) and needs one solve instead of two. An order
+  refitted on the whole window. With the ridge, BIC renders slightly better on the simulated
+  tissue (MAE in motion with contact 0.065 N against 0.069 N, seed 0, no delay; also at 50 ms
+  and 300 ms delay and on seeds 1 and 2) and needs one solve instead of two. An order
   whose polynomial, evaluated over the support the window saw, leaves the measured force range
   by more than that range again (plus 0.5 N) is passed over: the fallback to a lower N before
   extrapolation reaches the leader.
@@ -225,7 +226,7 @@ class IdentifyConfig:
     """Shift of the equilibrated normal matrix's diagonal that makes its Cholesky factor exist."""
     refinements: int = 1
     """Refinement steps against the unshifted normal equations (see ``solve_all_orders``)."""
-    ridge_scale: float = 0.3
+    ridge_scale: float = 0.03
     """Ridge λ = ridge_scale × (residual of the previous order-5 fit / Σf²) per axis: no
     shrinkage on noise-free data, strong shrinkage where the force is mostly noise."""
     motion_floor: float = 1e-3
