@@ -111,11 +111,11 @@ def run_lab(config: LabConfig, scenario: PegTransfer | None = None,
             if k % per_leader_tick == per_leader_tick - 1:
                 for kind, payload in to_leader.receive(t):
                     (leader.on_impedance if kind == "impedance" else leader.on_force)(t, payload)
+                device.step(leader_dt)  # the handle's physics up to now, under the last force
                 state = replace(device.read(), grip=scenario.grip(t))
                 force, motion = leader.step(t, state)
                 device.command(force)
                 to_follower.send(t, "motion", motion)
-                device.step(leader_dt)
                 lt.append(t)
                 rendered.append(force)
                 handle.append(device.true_pos_m)

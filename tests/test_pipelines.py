@@ -1,0 +1,253 @@
+"""The follower's and the leader's step functions, driven directly (no lab, no links)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from follower.pipeline import FollowerConfig, FollowerPipeline
+from follower.tip_force import NominalCompensation
+from follower.world import SurgicalWorld, WorldConfig
+from leader.devices.base import DeviceState
+from leader.pipeline import LeaderConfig, LeaderPipeline
+from shared import protocol
+from shared.nima import AxisModel, FeedbackMethod, ImpedanceModel, RenderConfig
+
+QUAT = (1.0, 0.0, 0.0, 0.0)
+
+
+def _motion(seq: int, t_s: float, pos=(0.0, 0.0, 0.0), clutch: bool = False, grip: float = 0.0) -> bytes:
+    return protocol.encode(protocol.MotionMsg(seq=seq, stamp_ns=int(t_s * 1e9), pos_m=pos, vel_m_s=(0.0, 0.0, 0.0),
+                                              quat_wxyz=QUAT, grip=grip, clutch=clutch, held=not clutch))
+
+
+# --------------------------------------------------------------------------- follower
+
+
+def _follower(method=FeedbackMethod.NIMA, **kwargs):
+    world = SurgicalWorld(WorldConfig(), seed=1)
+    cfg = WorldConfig()
+    pipe = FollowerPipeline(FollowerConfig(method=method, **kwargs), NominalCompensation(cfg.tool_mass_kg, cfg.trocar))
+    return world, pipe
+
+
+def _run_follower(world, pipe, seconds: float) -> list[tuple[float, str, bytes]]:
+    out = []
+    for _ in range(int(round(seconds * world.config.rate_hz))):
+        world.step()
+        t = world.t_s
+        world.command_tip(pipe.robot_target(t))
+        raw, robot = world.read_sensor()
+        for kind, payload in pipe.step(t, raw, robot):
+            out.append((t, kind, payload))
+    return out
+
+
+def test_follower_silent_while_taring_then_publishes_impedance_at_publish_hz() -> None:
+    world, pipe = _follower()
+    assert pipe.config.publish_hz == 100.0
+    tare = _run_follower(world, pipe, pipe.config.tare_s - 0.002)
+    assert tare == []
+    assert not pipe.extractor.tared
+    _run_follower(world, pipe, 0.01)  # the tare finishes in here
+    assert pipe.extractor.tared
+    msgs = _run_follower(world, pipe, 1.0)
+    assert {kind for _, kind, _ in msgs} == {"impedance"}
+    assert 98 <= len(msgs) <= 102
+    decoded = [protocol.decode(payload, protocol.ImpedanceMsg) for _, _, payload in msgs]
+    seqs = [m.seq for m in decoded]
+    assert all(b > a for a, b in zip(seqs, seqs[1:]))
+    assert all(len(m.axes) == 3 for m in decoded)
+    # Published roughly every 10 ms.
+    gaps = np.diff([t for t, _, _ in msgs])
+    assert np.all(gaps > 0.008) and np.all(gaps < 0.012)
+    assert pipe.counters.models == seqs[-1] + 1
+
+
+def test_follower_dfr_publishes_forces_at_1khz_and_no_impedance() -> None:
+    world, pipe = _follower(FeedbackMethod.DFR)
+    assert _run_follower(world, pipe, pipe.config.tare_s - 0.002) == []
+    _run_follower(world, pipe, 0.01)
+    msgs = _run_follower(world, pipe, 1.0)
+    assert {kind for _, kind, _ in msgs} == {"force"}
+    assert 998 <= len(msgs) <= 1002
+    decoded = [protocol.decode(payload, protocol.ForceMsg) for _, _, payload in msgs]
+    seqs = [m.seq for m in decoded]
+    assert all(b > a for a, b in zip(seqs, seqs[1:]))
+    # At rest out of contact the tip-force estimate is only noise and the offset error.
+    forces = np.array([m.force_n for m in decoded])
+    assert np.all(np.linalg.norm(forces, axis=1) < 1.0)
+    assert pipe.counters.models == 0
+
+
+def test_follower_robot_target_follows_commands_goes_stale_and_clutches() -> None:
+    _, pipe = _follower()
+    home = np.array(pipe.config.home_tip_m)
+    assert pipe.robot_target(0.0) is None
+    assert pipe.robot_target(5.0) is None
+    pos = (0.004, -0.002, -0.006)
+    pipe.on_motion(1.0, _motion(0, 1.0, pos, grip=0.7))
+    np.testing.assert_allclose(pipe.robot_target(1.0), home + np.array(pos), atol=1e-15)
+    np.testing.assert_allclose(pipe.robot_target(1.0 + 0.5 * pipe.config.stale_command_s), home + np.array(pos), atol=1e-15)
+    assert pipe.grip == pytest.approx(0.7)
+    assert pipe.robot_target(1.0 + pipe.config.stale_command_s + 1e-3) is None  # stale: hold
+    # A fresh command revives it; a clutched one holds even when fresh.
+    pipe.on_motion(2.0, _motion(1, 2.0, (0.001, 0.0, 0.0)))
+    np.testing.assert_allclose(pipe.robot_target(2.0), home + np.array([0.001, 0.0, 0.0]), atol=1e-15)
+    pipe.on_motion(2.001, _motion(2, 2.001, (0.001, 0.0, 0.0), clutch=True))
+    assert pipe.robot_target(2.001) is None
+    pipe.on_motion(2.002, _motion(3, 2.002, (0.002, 0.0, 0.0)))
+    np.testing.assert_allclose(pipe.robot_target(2.002), home + np.array([0.002, 0.0, 0.0]), atol=1e-15)
+
+
+def test_follower_ignores_invalid_and_replayed_motion() -> None:
+    _, pipe = _follower()
+    home = np.array(pipe.config.home_tip_m)
+    pipe.on_motion(1.0, _motion(5, 1.0, (0.003, 0.0, 0.0), grip=0.2))
+    before = pipe.robot_target(1.0).copy()
+    bad = [b"", b"\x00\x01garbage", b"\xc1", protocol.encode(protocol.ForceMsg(seq=9, stamp_ns=0, force_n=(1.0, 0.0, 0.0)))]
+    for i, data in enumerate(bad):
+        pipe.on_motion(1.01 + 0.001 * i, data)
+    assert pipe.motion_filter.invalid == len(bad)
+    # Nothing changed, not even the command's age: it goes stale from the last valid one.
+    np.testing.assert_allclose(pipe.robot_target(1.05), before, atol=0)
+    assert pipe.grip == pytest.approx(0.2)
+    assert pipe.robot_target(1.0 + pipe.config.stale_command_s + 1e-3) is None
+    # An older seq is dropped, not applied.
+    pipe.on_motion(1.2, _motion(6, 1.2, (0.003, 0.0, 0.0)))
+    pipe.on_motion(1.201, _motion(4, 1.201, (-0.01, 0.0, 0.0)))
+    np.testing.assert_allclose(pipe.robot_target(1.201), home + np.array([0.003, 0.0, 0.0]), atol=1e-15)
+    assert pipe.motion_filter.dropped_out_of_order == 1
+    assert pipe.motion_filter.invalid == len(bad)
+
+
+# --------------------------------------------------------------------------- leader
+
+STIFF_Z = -2.0
+"""N per scaled u (1 mm): f_z = -2 N/mm · u_z, a spring pushing the handle back up."""
+
+
+def _spring_model(k: float = STIFF_Z, reference=(0.0, 0.0, 0.0)) -> ImpedanceModel:
+    z = AxisModel(1, np.array([k, 0.0, 0.0]), np.array([-0.02, -1.0, -10.0]), np.array([0.02, 1.0, 10.0]), -10.0, 10.0, 0.0)
+    return ImpedanceModel(axes=(AxisModel.zero(), AxisModel.zero(), z), reference_pos_m=np.array(reference))
+
+
+def _impedance(seq: int, t_s: float, model: ImpedanceModel | None = None) -> bytes:
+    return protocol.encode(protocol.impedance_msg(model or _spring_model(), seq=seq, stamp_ns=int(t_s * 1e9), window_end_ns=int(t_s * 1e9)))
+
+
+def _state(t_s: float, pos=(0.0, 0.0, -0.001), held: bool = True) -> DeviceState:
+    return DeviceState(t_s=t_s, pos_m=np.array(pos, dtype=float), vel_m_s=np.zeros(3), quat_wxyz=np.array(QUAT), grip=0.0, held=held)
+
+
+def test_leader_renders_zero_before_any_model() -> None:
+    leader = LeaderPipeline(LeaderConfig())
+    for k in range(300):
+        t = k * 1e-3
+        force, _ = leader.step(t, _state(t, pos=(0.01 * np.sin(3 * t), 0.0, -0.005 * t)))
+        assert np.array_equal(force, np.zeros(3))
+
+
+def test_leader_renders_the_model_then_fades_when_it_goes_stale() -> None:
+    render = RenderConfig()
+    leader = LeaderPipeline(LeaderConfig(render=render))
+    expected = np.array([0.0, 0.0, STIFF_Z * (-0.001 / 1e-3)])  # u_z = -1 mm → +2 N
+    t_model = 0.0
+    leader.on_impedance(t_model, _impedance(0, t_model))
+    forces = []
+    for k in range(400):
+        t = k * 1e-3
+        f, _ = leader.step(t, _state(t))
+        forces.append(f)
+    forces = np.array(forces)
+    ticks = np.arange(400) * 1e-3
+    # Rate limited up (200 N/s: 2 N in 10 ms), then exactly the model's force while fresh.
+    assert np.linalg.norm(forces[1]) <= render.max_rise_n_s * 1e-3 + 1e-12
+    fresh = (ticks >= 0.02) & (ticks <= render.stale_s)
+    np.testing.assert_allclose(forces[fresh], np.broadcast_to(expected, forces[fresh].shape), atol=1e-12)
+    # Fading: never growing, and exactly zero once older than stale_s + fade_s.
+    fading = (ticks > render.stale_s) & (ticks <= render.stale_s + render.fade_s + 2e-3)
+    mags = np.linalg.norm(forces[fading], axis=1)
+    assert np.all(np.diff(mags) <= 1e-12)
+    assert mags[0] > 1.9 and mags[len(mags) // 2] < 1.9
+    gone = ticks > t_model + render.stale_s + render.fade_s + 1e-3
+    assert np.all(forces[gone] == 0.0)
+    # A new model brings the force back.
+    leader.on_impedance(0.4, _impedance(1, 0.4))
+    for k in range(400, 450):
+        f, _ = leader.step(k * 1e-3, _state(k * 1e-3))
+    np.testing.assert_allclose(f, expected, atol=1e-12)
+
+
+def test_leader_force_follows_the_handle_through_the_model() -> None:
+    leader = LeaderPipeline(LeaderConfig())
+    leader.on_impedance(0.0, _impedance(0, 0.0, _spring_model(reference=(0.0, 0.0, -0.002))))
+    for k in range(60):
+        f, _ = leader.step(k * 1e-3, _state(k * 1e-3, pos=(0.0, 0.0, -0.005)))
+    np.testing.assert_allclose(f, [0.0, 0.0, 6.0], atol=1e-12)  # u = -3 mm from the reference
+    # Released handle: the presence gate drops the force at once.
+    f, _ = leader.step(0.06, _state(0.06, pos=(0.0, 0.0, -0.005), held=False))
+    assert np.array_equal(f, np.zeros(3))
+
+
+def test_leader_motion_message_decodes_with_increasing_seq_and_clutch() -> None:
+    leader = LeaderPipeline(LeaderConfig())
+    seqs = []
+    for k in range(50):
+        t = k * 1e-3
+        held = (k // 7) % 2 == 0
+        pos = (0.001 * k, -0.0005 * k, 0.002)
+        _, data = leader.step(t, _state(t, pos=pos, held=held))
+        msg = protocol.decode(data, protocol.MotionMsg)
+        assert msg.clutch == (not held)
+        assert msg.held == held
+        np.testing.assert_allclose(msg.pos_m, pos, atol=1e-15)
+        assert msg.stamp_ns == int(round(t * 1e9))
+        seqs.append(msg.seq)
+    assert seqs == list(range(50))
+
+
+def test_leader_dfr_renders_the_received_force() -> None:
+    render = RenderConfig()
+    leader = LeaderPipeline(LeaderConfig(method=FeedbackMethod.DFR, render=render))
+    measured = (1.0, -0.5, 0.3)
+    f, _ = leader.step(0.0, _state(0.0))
+    assert np.array_equal(f, np.zeros(3))
+    leader.on_force(0.0, protocol.encode(protocol.ForceMsg(seq=0, stamp_ns=0, force_n=measured)))
+    forces = []
+    for k in range(1, 40):
+        t = k * 1e-3
+        # refreshed every tick, as the follower's 1 kHz stream does
+        leader.on_force(t, protocol.encode(protocol.ForceMsg(seq=k, stamp_ns=int(t * 1e9), force_n=measured)))
+        f, _ = leader.step(t, _state(t, held=(k % 2 == 0)))  # DFR has no presence gate
+        forces.append(f)
+    assert np.linalg.norm(forces[0]) <= render.max_rise_n_s * 1e-3 + 1e-12  # rate limited
+    np.testing.assert_allclose(forces[-1], measured, atol=1e-12)
+    # Never models in DFR: an impedance message changes nothing.
+    leader.on_impedance(0.04, _impedance(0, 0.04))
+    leader.on_force(0.04, protocol.encode(protocol.ForceMsg(seq=100, stamp_ns=0, force_n=measured)))
+    f, _ = leader.step(0.04, _state(0.04))
+    np.testing.assert_allclose(f, measured, atol=1e-12)
+
+
+def test_leader_drops_replayed_and_counts_invalid_messages() -> None:
+    leader = LeaderPipeline(LeaderConfig())
+    leader.on_impedance(0.0, _impedance(5, 0.0, _spring_model(k=-2.0)))
+    leader.on_impedance(0.001, _impedance(3, 0.001, _spring_model(k=-4.0)))  # replayed
+    leader.on_impedance(0.002, _impedance(5, 0.002, _spring_model(k=-4.0)))  # repeated
+    leader.on_impedance(0.003, b"not msgpack at all")
+    assert leader.impedance_filter.dropped_out_of_order == 2
+    assert leader.impedance_filter.invalid == 1
+    for k in range(50):
+        f, _ = leader.step(k * 1e-3, _state(k * 1e-3))
+    np.testing.assert_allclose(f, [0.0, 0.0, 2.0], atol=1e-12)  # still the seq-5 model (k = -2)
+
+    dfr = LeaderPipeline(LeaderConfig(method=FeedbackMethod.DFR))
+    dfr.on_force(0.0, protocol.encode(protocol.ForceMsg(seq=2, stamp_ns=0, force_n=(0.0, 1.0, 0.0))))
+    dfr.on_force(0.001, protocol.encode(protocol.ForceMsg(seq=1, stamp_ns=0, force_n=(0.0, -3.0, 0.0))))
+    assert dfr.force_filter.dropped_out_of_order == 1
+    for k in range(50):
+        f, _ = dfr.step(k * 1e-3, _state(k * 1e-3))
+        if k % 10 == 0:  # keep it fresh with newer copies of the same force
+            dfr.on_force(k * 1e-3, protocol.encode(protocol.ForceMsg(seq=3 + k, stamp_ns=0, force_n=(0.0, 1.0, 0.0))))
+    np.testing.assert_allclose(f, [0.0, 1.0, 0.0], atol=1e-12)
