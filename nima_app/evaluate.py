@@ -52,7 +52,8 @@ def phase_errors(run: LabRun, reference: np.ndarray, phase: np.ndarray) -> dict:
 
 def kickback_after(run: LabRun, release_s: float) -> dict:
     """Rendered force after the hand lets go: peak, time until it stays below 0.05 N, and the
-    largest change in one tick."""
+    largest change in one tick (including the drop at the release itself: the presence gate
+    removes the force within a tick on purpose, a bounded fall of at most 8000 N/s)."""
     after = run.leader_t_s >= release_s
     magnitude = np.linalg.norm(run.rendered_n[after], axis=1)
     t = run.leader_t_s[after]

@@ -283,15 +283,17 @@ class SimHapticDevice(DeviceBase):
             return
         n = max(1, math.ceil(dt / cfg.max_substep_s - 1e-9))  # 1 ms / 0.5 ms is 2, not 3
         h = dt / n
-        pos, vel, t = self._pos, self._vel, self._t_s
-        for _ in range(n):
+        pos, vel, start = self._pos, self._vel, self._t_s
+        for k in range(n):
+            t = start + k * h
             mass = cfg.handle_mass_kg + self.hand.mass_kg(t)
             force = self._force + self.hand.force_on_handle(t, pos, vel) - cfg.drag_n_s_m * vel
             vel = vel + (h / mass) * force
             pos = pos + h * vel
             pos, vel = constrain_to_workspace(pos, vel, cfg.workspace_radius_m, cfg.workspace_height_m)
-            t += h
-        self._pos, self._vel, self._t_s = pos, vel, t
+        # Rounded to the nanosecond: a running sum of 1 ms steps must not drift behind the
+        # clock of whoever drives the device (a release at 8.0 s happens at the 8000th step).
+        self._pos, self._vel, self._t_s = pos, vel, round(start + dt, 9)
 
     def _require_connected(self, action: str) -> None:
         if not self._connected:
