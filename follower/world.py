@@ -85,7 +85,8 @@ class Recording:
     """Index into ``PHASES`` per sample."""
 
 
-def _smooth(x: np.ndarray) -> np.ndarray:
+def smootherstep(x: np.ndarray) -> np.ndarray:
+    """C² ramp from 0 (x ≤ 0) to 1 (x ≥ 1): scripted motions start and stop without jerk."""
     x = np.clip(x, 0.0, 1.0)
     return x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
 
@@ -103,11 +104,11 @@ def scripted_path(t_s: np.ndarray, rng: np.random.Generator, durations_s: tuple[
     tf = t_s[free]
     pos[free, 0] = 0.01 * np.sin(2 * np.pi * f1 * tf + ph[0])
     pos[free, 1] = 0.008 * np.sin(2 * np.pi * f2 * tf + ph[1])
-    pos[free, 2] = 0.008 - 0.0085 * _smooth((tf - (t1 - 1.0)) / 1.0)
+    pos[free, 2] = 0.008 - 0.0085 * smootherstep((tf - (t1 - 1.0)) / 1.0)
     # Contact: indentation 1..7 mm with two frequencies, lateral drag of a few mm.
     contact = (t_s >= t1) & (t_s < t2)
     tc = t_s[contact] - t1
-    ramp = _smooth(tc / 0.5)
+    ramp = smootherstep(tc / 0.5)
     x0, y0 = pos[free][-1, 0] if free.any() else 0.0, pos[free][-1, 1] if free.any() else 0.0
     depth = 0.0005 + ramp * (0.0035 + 0.0025 * np.sin(2 * np.pi * 0.9 * tc + ph[2]) + 0.001 * np.sin(2 * np.pi * 2.3 * tc))
     pos[contact, 0] = x0 + ramp * 0.004 * np.sin(2 * np.pi * f3 * tc)

@@ -57,6 +57,13 @@ def _non_negative(text: str) -> float:
     return value
 
 
+def _fraction(text: str) -> float:
+    value = _non_negative(text)
+    if value >= 1.0:
+        raise argparse.ArgumentTypeError(f"must be below 1, got {text!r}")
+    return value
+
+
 def _add_method_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("method")
     g.add_argument("--delay-s", type=_non_negative, default=0.0, help="one-way delay between follower and leader [s] (default 0)")
@@ -191,7 +198,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     total = len(args.delays) * len(METHODS)
     with tqdm(total=total, desc="eval", unit="run", disable=None, leave=False) as bar:
         report, series = run_eval(args.scenario, args.seed, args.delays, jobs=args.jobs, keep_series=bool(args.plots),
-                                  progress=lambda done, _total: bar.update(done - bar.n), noise_n=args.noise_n)
+                                  progress=lambda done, _total: bar.update(done - bar.n), noise_n=args.noise_n,
+                                  jitter_s=args.jitter_s, loss=args.loss)
     print(format_table(report))
     try:
         if args.json:
@@ -242,6 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", help="write forces.png, error_histograms.png and orders.png into this folder")
     p.add_argument("--noise-n", type=_non_negative, default=0.03,
                    help="sensor noise SD per axis [N] (default 0.03, a Bota SensONE-class sensor)")
+    p.add_argument("--jitter-s", type=_non_negative, default=0.0, help="extra delay per message, uniform in [0, J] [s] (default 0)")
+    p.add_argument("--loss", type=_fraction, default=0.0, help="share of messages lost on each link (default 0)")
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2)")
     p.set_defaults(func=cmd_eval)
 

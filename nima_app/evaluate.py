@@ -93,9 +93,10 @@ def summarize_run(run: LabRun, scenario, round_trip_s: float) -> dict:
 
 
 def _job(args: tuple) -> tuple[dict, dict]:
-    scenario_name, seed, method, round_trip_s, keep, noise_n = args
+    scenario_name, seed, method, round_trip_s, keep, noise_n, jitter_s, loss = args
     scenario = SCENARIOS[scenario_name]()
-    config = LabConfig(method=method, delay_s=round_trip_s / 2, seed=seed, world=replace(WorldConfig(), noise_n=noise_n))
+    config = LabConfig(method=method, delay_s=round_trip_s / 2, jitter_s=jitter_s, loss=loss, seed=seed,
+                       world=replace(WorldConfig(), noise_n=noise_n))
     run = run_lab(config, scenario)
     series = {}
     if keep:
@@ -108,12 +109,13 @@ def _job(args: tuple) -> tuple[dict, dict]:
 
 def run_eval(scenario: str = "peg-transfer", seed: int = 0, delays_s: tuple[float, ...] = (0.0, 0.05, 0.3, 1.0),
              methods: tuple[str, ...] = METHODS, jobs: int = 2, keep_series: bool = False,
-             progress: Callable[[int, int], None] | None = None, noise_n: float | None = None) -> tuple[dict, dict]:
+             progress: Callable[[int, int], None] | None = None, noise_n: float | None = None,
+             jitter_s: float = 0.0, loss: float = 0.0) -> tuple[dict, dict]:
     """Every method at every delay; returns (report, series keyed by (method, delay))."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
     noise_n = WorldConfig().noise_n if noise_n is None else float(noise_n)
-    work = [(scenario, seed, m, d, keep_series, noise_n) for d in delays_s for m in methods]
+    work = [(scenario, seed, m, d, keep_series, noise_n, jitter_s, loss) for d in delays_s for m in methods]
     results: list[dict] = [None] * len(work)  # type: ignore[list-item]
     series: dict = {}
     if jobs > 1:
@@ -136,6 +138,7 @@ def run_eval(scenario: str = "peg-transfer", seed: int = 0, delays_s: tuple[floa
         "noise_n": noise_n,
         "noise_floor_mae_n": noise_n * math.sqrt(8.0 / math.pi),
         "delays": "round trip; each direction gets half",
+        "link": {"jitter_s": jitter_s, "loss": loss},
         "results": results,
     }
     return report, series

@@ -17,13 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from follower.world import smootherstep
+
 PHASES = ("free", "contact", "released")
 SURFACE_Z_M = -0.010
-
-
-def _smooth(x):
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
 
 
 @dataclass(frozen=True)
@@ -71,28 +68,28 @@ class PegTransfer:
         if t < self.free_end_s:  # sweep above the board, then come down over pole A
             tf = t - self.rest_s
             span = self.free_end_s - self.rest_s
-            fade = _smooth(tf / 0.4) * (1.0 - _smooth((tf - (span - 0.5)) / 0.5))
+            fade = smootherstep(tf / 0.4) * (1.0 - smootherstep((tf - (span - 0.5)) / 0.5))
             p[0] = 0.012 * np.sin(2 * np.pi * 0.8 * tf) * fade
             p[1] = 0.008 * np.sin(2 * np.pi * 0.55 * tf) * fade
-            p[2] = SURFACE_Z_M * _smooth(tf / span)
+            p[2] = SURFACE_Z_M * smootherstep(tf / span)
             return p
         if t < self.carry_start_s:  # press on pad A and grasp
             return self._press(t - self.free_end_s, x0=0.0, phase=0.0)
         if t < self.carry_end_s:  # lift and carry to pole B, blending one pressing motion into the next
-            s = _smooth((t - self.carry_start_s) / (self.carry_end_s - self.carry_start_s))
+            s = smootherstep((t - self.carry_start_s) / (self.carry_end_s - self.carry_start_s))
             start = self._press(t - self.free_end_s, x0=0.0, phase=0.0)
             end = self._press(t - self.carry_end_s, x0=self.transfer_x_m, phase=1.3)
             lift = np.array([0.0, 0.0, 0.012 * np.sin(np.pi * s) ** 2])
             return (1 - s) * start + s * end + lift
         # Press the peg down on pad B, then come to rest in contact before letting go.
         stop_s, still_s = self.release_s - self.settle_s, self.release_s - 0.1
-        w = _smooth((t - stop_s) / (still_s - stop_s))
+        w = smootherstep((t - stop_s) / (still_s - stop_s))
         moving = self._press(min(t, self.release_s) - self.carry_end_s, x0=self.transfer_x_m, phase=1.3)
         resting = self._press(stop_s - self.carry_end_s, x0=self.transfer_x_m, phase=1.3)
         return (1 - w) * moving + w * resting
 
     def _press(self, tc: float, x0: float, phase: float) -> np.ndarray:
-        ramp = _smooth(tc / 0.5)  # zero before the press starts (tc < 0)
+        ramp = smootherstep(tc / 0.5)  # zero before the press starts (tc < 0)
         depth = 0.003 + ramp * (0.007 + 0.004 * np.sin(2 * np.pi * 0.9 * tc + phase) + 0.0015 * np.sin(2 * np.pi * 2.1 * tc))
         return np.array([
             x0 + ramp * 0.004 * np.sin(2 * np.pi * 0.6 * tc + phase),
