@@ -24,7 +24,7 @@ class MotionSource(str, Enum):
     ``command`` (default, the thesis' wording): the leader's motion commands as they arrive.
     The model then maps the leader's own motion to the force it will meet, the arm's tracking
     lag included, which is exactly what the leader renders it against: in the lab (peg transfer,
-    no delay) NIMA's contact MAE is 0.094 N this way against 0.144 N with ``robot``, where the
+    no delay) NIMA's contact MAE is 0.087 N this way against 0.144 N with ``robot``, where the
     arm's ~40 ms lag separates the identified motion from the rendered one.
     ``robot``: the arm's measured tip motion, expressed in the leader frame.
     """
