@@ -159,8 +159,10 @@ def format_table(report: dict) -> str:
 
 
 def write_json(path: str | Path, report: dict) -> None:
+    """Write the report, creating its folder (the quick start writes into out/eval/)."""
     from nima_app.recording_csv import write_atomically
 
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     write_atomically(path, lambda h: json.dump(report, h, indent=2))
 
 

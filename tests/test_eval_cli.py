@@ -24,7 +24,8 @@ def _nima(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def eval_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("eval")
-    json_path, plots = out / "eval.json", out / "plots"
+    # Both into a folder that does not exist yet, as in the README's quick start.
+    json_path, plots = out / "new" / "eval.json", out / "new"
     proc = _nima("eval", "--delays", "0", "--json", str(json_path), "--plots", str(plots))
     return proc, json_path, plots
 
