@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Callable
 
 import numpy as np
 
@@ -57,6 +58,17 @@ class FollowerConfig:
                 raise ValueError(f"{name} must be > 0")
 
 
+def follower_config_for(method: str, identify: IdentifyConfig | None = None, **kwargs) -> FollowerConfig:
+    """The follower's configuration for 'nima', 'ima' (NIMA with orders (1,)) or 'dfr'."""
+    if method not in ("nima", "ima", "dfr"):
+        raise ValueError(f"method must be nima, ima or dfr, got {method!r}")
+    identify = identify or IdentifyConfig()
+    if method == "ima":
+        identify = IdentifyConfig(**{**identify.__dict__, "orders": (1,)})
+    feedback = FeedbackMethod.DFR if method == "dfr" else FeedbackMethod.NIMA
+    return FollowerConfig(method=feedback, identify=identify, **kwargs)
+
+
 @dataclass
 class FollowerCounters:
     samples: int = 0
@@ -65,8 +77,11 @@ class FollowerCounters:
 
 
 class FollowerPipeline:
-    def __init__(self, config: FollowerConfig, extractor) -> None:
+    def __init__(self, config: FollowerConfig, extractor, stamp_ns: Callable[[float], int] | None = None) -> None:
+        """``stamp_ns`` turns the pipeline's time into message stamps (default: the same clock in
+        ns; a service passes the wall clock so that receivers can measure latency)."""
         self.config = config
+        self._stamp_ns = stamp_ns or _ns
         self.extractor = extractor
         self.home_tip_m = np.array(config.home_tip_m, dtype=float)
         self.identifier = Identifier(config.identify, config.motion.definition, config.motion.increment_s)
@@ -92,7 +107,8 @@ class FollowerPipeline:
         if msg is None:
             return
         self._command, self._command_t_s = msg, t_s
-        self._command_motion.update(t_s, np.array(msg.pos_m))
+        # Derivatives from the leader's own sampling times: arrival times bunch up on a network.
+        self._command_motion.update(msg.stamp_ns * 1e-9, np.array(msg.pos_m))
 
     @property
     def motion_filter(self) -> protocol.SequenceFilter:
@@ -129,7 +145,7 @@ class FollowerPipeline:
         if cfg.method is FeedbackMethod.DFR:
             if t_s >= self._next_force_s:
                 self._next_force_s += 1.0 / cfg.force_hz * max(1, int((t_s - self._next_force_s) * cfg.force_hz) + 1)
-                msg = protocol.ForceMsg(seq=self._force_seq, stamp_ns=_ns(t_s), force_n=np.clip(self.tip_force_n, -protocol.MAX_FORCE_N, protocol.MAX_FORCE_N))
+                msg = protocol.ForceMsg(seq=self._force_seq, stamp_ns=self._stamp_ns(t_s), force_n=np.clip(self.tip_force_n, -protocol.MAX_FORCE_N, protocol.MAX_FORCE_N))
                 self._force_seq += 1
                 self.counters.forces += 1
                 out.append(("force", protocol.encode(msg)))
@@ -147,7 +163,8 @@ class FollowerPipeline:
         self.identifier.add_batch(np.array(t), np.array(motion), np.array(force))
         model, _ = self.identifier.identify()
         self.last_model = model
-        msg = protocol.impedance_msg(model, seq=self._model_seq, stamp_ns=_ns(t_s), window_end_ns=_ns(model.window_end_s))
+        msg = protocol.impedance_msg(model, seq=self._model_seq, stamp_ns=self._stamp_ns(t_s),
+                                     window_end_ns=self._stamp_ns(model.window_end_s))
         self._model_seq += 1
         self.counters.models += 1
         return protocol.encode(msg)

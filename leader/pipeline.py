@@ -30,8 +30,12 @@ class LeaderConfig:
 
 
 class LeaderPipeline:
-    def __init__(self, config: LeaderConfig) -> None:
+    def __init__(self, config: LeaderConfig, stamp_ns=None) -> None:
+        """``stamp_ns(t_s) -> int`` stamps outgoing messages (default: t_s in ns)."""
         self.config = config
+        self._stamp_ns = stamp_ns or (lambda t: max(int(round(t * 1e9)), 0))
+        self.model_stamp_ns: int | None = None
+        """Sender's stamp of the model in use (for publish → apply latency)."""
         self.renderer = ForceRenderer(config.render)
         self.tracker = MotionTracker(config.motion)
         self.impedance_filter = protocol.SequenceFilter()
@@ -47,15 +51,24 @@ class LeaderPipeline:
         msg = self.impedance_filter.receive(data, protocol.ImpedanceMsg)
         if msg is not None:
             self.model, self._model_received_s = protocol.impedance_model(msg), t_s
+            self.model_stamp_ns = msg.stamp_ns
 
     def on_force(self, t_s: float, data: bytes) -> None:
         msg = self.force_filter.receive(data, protocol.ForceMsg)
         if msg is not None:
             self._measured, self._measured_received_s = np.array(msg.force_n), t_s
 
-    def on_follower_lost(self) -> None:
-        """The follower's liveliness token is gone: nothing received counts as fresh."""
-        self._model_received_s = self._measured_received_s = -np.inf
+    def on_follower_lost(self, t_s: float) -> None:
+        """The follower's liveliness token is gone: what was received counts as stale from now,
+        so the force starts its smooth fade at once instead of after ``stale_s``."""
+        stale_from = t_s - self.config.render.stale_s
+        self._model_received_s = min(self._model_received_s, stale_from)
+        self._measured_received_s = min(self._measured_received_s, stale_from)
+
+    def on_follower_back(self) -> None:
+        """A (restarted) follower appeared: it counts its messages from 0 again."""
+        self.impedance_filter.reset()
+        self.force_filter.reset()
 
     def step(self, t_s: float, state) -> tuple[np.ndarray, bytes]:
         """READ (state) → COMPUTE → the force to WRITE to the device, and the motion message.
@@ -73,7 +86,7 @@ class LeaderPipeline:
             basis = leader_basis(self.model, kin, self.tracker.increment())
             force = self.renderer.step(t_s, self.model, t_s - self._model_received_s, basis, speed, state.held)
         self.force_n = force
-        msg = protocol.MotionMsg(seq=self._seq, stamp_ns=max(int(round(t_s * 1e9)), 0), pos_m=state.pos_m, vel_m_s=state.vel_m_s,
+        msg = protocol.MotionMsg(seq=self._seq, stamp_ns=self._stamp_ns(t_s), pos_m=state.pos_m, vel_m_s=state.vel_m_s,
                                  quat_wxyz=state.quat_wxyz, grip=float(np.clip(state.grip, 0.0, 1.0)),
                                  clutch=not state.held, held=bool(state.held))
         self._seq += 1

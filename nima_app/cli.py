@@ -3,8 +3,11 @@
 Subcommands:
   identify   NIMA offline on a CSV recording, as the follower and the leader would run it
   synth      write a recording of the simulated tissue (known nonlinear impedance)
-  demo       synthesise a recording and compare NIMA, IMA and the two gates on it
+  compare    offline: NIMA, IMA, gates and motion definitions on a synthetic recording
   eval       NIMA vs IMA vs DFR in the closed-loop lab at several delays (the thesis' comparison)
+  follower   the follower service (zenoh)
+  leader     the leader service (zenoh)
+  demo       follower and leader as two processes over zenoh on loopback
 """
 
 from __future__ import annotations
@@ -174,10 +177,69 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    from nima_app.demo import run_demo
+def cmd_compare(args: argparse.Namespace) -> int:
+    from nima_app.compare import run_compare
 
-    return run_demo(Path(args.out), seed=args.seed, delay_s=args.delay_s)
+    return run_compare(Path(args.out), seed=args.seed, delay_s=args.delay_s)
+
+
+def _session_or_exit(args: argparse.Namespace, prog: str):
+    from shared.transport import open_session, options_from_args
+
+    try:
+        return open_session(options_from_args(args))
+    except Exception as exc:  # a bad endpoint or --cfg: say so in one line
+        print(f"nima {prog}: error: cannot open the zenoh session: {exc}", file=sys.stderr)
+        return None
+
+
+def cmd_follower(args: argparse.Namespace) -> int:
+    from follower.service import FollowerServiceConfig, run_follower
+
+    session = _session_or_exit(args, "follower")
+    if session is None:
+        return EXIT_BAD_INPUT
+    with session:
+        stats = run_follower(session, FollowerServiceConfig(arm=args.arm, method=args.method, seed=args.seed,
+                                                            duration_s=args.duration_s, record=args.record))
+    _write_stats(args, stats)
+    return 0
+
+
+def cmd_leader(args: argparse.Namespace) -> int:
+    from leader.devices.sim import HandConfig, SimDeviceConfig, SimHapticDevice, SimOperatorHand
+    from leader.service import LeaderServiceConfig, run_leader
+    from nima_app.scenario import PegTransfer
+
+    session = _session_or_exit(args, "leader")
+    if session is None:
+        return EXIT_BAD_INPUT
+    task = PegTransfer()  # the simulated operator performs the peg transfer
+    device = SimHapticDevice(SimDeviceConfig(), SimOperatorHand(HandConfig(), task.path))
+    with session:
+        try:
+            stats = run_leader(session, LeaderServiceConfig(arm=args.arm, method=args.method, duration_s=args.duration_s,
+                                                            record=args.record, wait_follower_s=args.wait_follower_s),
+                               device, grip=task.grip)
+        except TimeoutError as exc:
+            print(f"nima leader: error: {exc}", file=sys.stderr)
+            return 1
+    _write_stats(args, stats)
+    return 0
+
+
+def _write_stats(args: argparse.Namespace, stats: dict) -> None:
+    if args.stats:
+        from nima_app.recording_csv import write_atomically
+
+        Path(args.stats).parent.mkdir(parents=True, exist_ok=True)
+        write_atomically(args.stats, lambda h: json.dump(stats, h, indent=2))
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from nima_app.services_demo import run_services_demo
+
+    return run_services_demo(duration_s=args.duration_s, method=args.method, seed=args.seed, json_path=args.json, out_dir=Path(args.out))
 
 
 def parse_delays(text: str) -> tuple[float, ...]:
@@ -255,12 +317,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2)")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("demo", help="NIMA vs IMA, presence vs velocity gate, on the simulated tissue",
-                       description="Synthesises a recording, runs NIMA and IMA with both gates, prints a table per phase and "
-                                   "writes CSVs, summary.json and a plot into --out.")
-    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p = sub.add_parser("compare", help="offline: NIMA vs IMA, gates, motion definitions, letting go, on a synthetic recording",
+                       description="Synthesises a recording, runs NIMA and IMA with both gates and both motion definitions, "
+                                   "simulates letting go of the handle, prints tables and writes CSVs, summary.json and a plot into --out.")
+    p.add_argument("--out", default="out/compare", help="output folder (default out/compare)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--delay-s", type=_non_negative, default=0.0, help="one-way delay [s] (default 0)")
+    p.set_defaults(func=cmd_compare)
+
+    from shared.transport import add_zenoh_arguments
+
+    for role, helptext in (("follower", "the follower service: simulated arm, sensor and tissue; identification; publishing"),
+                           ("leader", "the leader service: simulated console at 1 kHz, local rendering, motion commands")):
+        p = sub.add_parser(role, help=helptext, description=helptext + ". Runs until --duration-s passes or Ctrl-C.")
+        p.add_argument("--arm", default="left", help="arm name, namespaces the keys: nima/<arm>/... (default left)")
+        p.add_argument("--method", choices=("nima", "ima", "dfr"), default="nima")
+        p.add_argument("--duration-s", type=_positive, help="stop after this long (default: run until stopped)")
+        p.add_argument("--record", help="write this side's force series to an .npz file at exit")
+        p.add_argument("--stats", help="write counters and loop statistics to this JSON file at exit")
+        if role == "follower":
+            p.add_argument("--seed", type=int, default=0)
+        else:
+            p.add_argument("--wait-follower-s", type=_positive, default=20.0, help="how long to wait for the follower (default 20)")
+        add_zenoh_arguments(p)
+        p.set_defaults(func=cmd_follower if role == "follower" else cmd_leader)
+
+    p = sub.add_parser("demo", help="follower and leader as two processes over zenoh on loopback, peg transfer",
+                       description="Starts a follower and a leader service as two processes talking over zenoh on loopback, runs "
+                                   "the peg-transfer task, stops both and prints message rates, rendering error per phase, the "
+                                   "leader loop's period and publish-to-apply latency.")
+    p.add_argument("--duration-s", type=_positive, default=10.0, help="task duration (default 10, the whole peg transfer)")
+    p.add_argument("--method", choices=("nima", "ima", "dfr"), default="nima")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", help="write the summary to this file")
+    p.add_argument("--out", default="out/demo", help="folder for the two services' recordings (default out/demo)")
     p.set_defaults(func=cmd_demo)
     return parser
 

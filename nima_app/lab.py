@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from follower.pipeline import FollowerConfig, FollowerPipeline
+from follower.pipeline import FollowerConfig, FollowerPipeline, follower_config_for
 from follower.tip_force import NominalCompensation
 from follower.world import SurgicalWorld, WorldConfig
 from leader.devices.sim import HandConfig, SimDeviceConfig, SimHapticDevice, SimOperatorHand
@@ -66,9 +66,7 @@ class LabRun:
 
 
 def follower_config(config: LabConfig) -> FollowerConfig:
-    method = FeedbackMethod.DFR if config.method == "dfr" else FeedbackMethod.NIMA
-    identify = replace(config.identify, orders=(1,)) if config.method == "ima" else config.identify
-    return FollowerConfig(method=method, identify=identify, home_tip_m=config.world.home_tip_m)
+    return follower_config_for(config.method, config.identify, home_tip_m=config.world.home_tip_m)
 
 
 def run_lab(config: LabConfig, scenario: PegTransfer | None = None,

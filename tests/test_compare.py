@@ -1,4 +1,4 @@
-"""The quick start's main job, on a shortened manoeuvre: it runs and writes what it says."""
+"""nima compare on a shortened manoeuvre: it runs and writes what it says."""
 
 from __future__ import annotations
 
@@ -6,11 +6,11 @@ import json
 
 import matplotlib.image
 
-from nima_app.demo import VARIANTS, run_demo
+from nima_app.compare import VARIANTS, run_compare
 
 
-def test_demo_writes_tables_csvs_summary_and_plot(tmp_path, capsys) -> None:
-    assert run_demo(tmp_path, seed=3, durations_s=(0.6, 1.6, 0.5, 0.4)) == 0
+def test_compare_writes_tables_csvs_summary_and_plot(tmp_path, capsys) -> None:
+    assert run_compare(tmp_path, seed=3, durations_s=(0.6, 1.6, 0.5, 0.4)) == 0
     out = capsys.readouterr().out
     for name in VARIANTS:
         assert name in out

@@ -1,4 +1,4 @@
-"""``nima demo``: the method on the simulated tissue, NIMA against IMA, gate against gate.
+"""``nima compare``: the method on the simulated tissue, offline, NIMA against IMA, gate against gate.
 
 Runs everything in one process on a synthesised recording (the Zenoh services are a separate
 deployment); prints a table of errors per phase and writes CSVs, a JSON summary and a plot.
@@ -34,7 +34,7 @@ def method_args(options: list[str]) -> argparse.Namespace:
     return parser.parse_args(options)
 
 
-def run_demo(out_dir: Path, seed: int = 0, delay_s: float = 0.0,
+def run_compare(out_dir: Path, seed: int = 0, delay_s: float = 0.0,
              durations_s: tuple[float, float, float, float] = (2.0, 6.0, 2.0, 2.0)) -> int:
     from nima_app.cli import _run_with_progress, offline_config, summarize
     from nima_app.recording_csv import CsvRecording, write_atomically, write_recording, write_rendered

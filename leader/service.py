@@ -1,0 +1,134 @@
+"""``nima leader``: the console as a long-running Zenoh service with a 1 kHz haptic loop.
+
+Every 1 ms, READ → COMPUTE → WRITE: take the newest impedance (or force) message that arrived
+(a ring of one: never a backlog, never a wait on the network), advance and read the device,
+render with ``LeaderPipeline``, command the force, publish the motion. The follower's liveliness
+token is watched: when it goes, the force fades out at once (smoothly); when it comes back, the
+sequence filters reset for the restarted follower. ``finally`` zeroes the device's force.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from leader.pipeline import LeaderConfig, LeaderPipeline
+from shared import keys
+from shared.nima import FeedbackMethod, RenderConfig
+from shared.realtime import Latest, LoopClock
+
+
+@dataclass(frozen=True)
+class LeaderServiceConfig:
+    arm: str = "left"
+    method: str = "nima"
+    duration_s: float | None = None
+    record: str | None = None
+    """Write the rendered force and handle state to this .npz file at exit."""
+    wait_follower_s: float = 20.0
+    """How long to wait for the follower's liveliness token before starting."""
+    render: RenderConfig = field(default_factory=RenderConfig)
+
+
+class _Presence:
+    def __init__(self) -> None:
+        self.alive = threading.Event()
+        self.lost = threading.Event()
+        self.back = threading.Event()
+
+    def on_sample(self, sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.alive.set()
+            self.back.set()
+        else:
+            self.alive.clear()
+            self.lost.set()
+
+
+def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: threading.Event | None = None) -> dict:
+    """Run the haptic loop on ``device`` (connected here, closed at the end) until
+    ``duration_s`` passes or ``stop`` is set. ``grip(t_s)``, if given, replaces the device's
+    gripper reading (a simulated operator's grasp). Returns counters and loop statistics."""
+    stop = stop or threading.Event()
+    if config.method not in ("nima", "ima", "dfr"):
+        raise ValueError(f"method must be nima, ima or dfr, got {config.method!r}")
+    method = FeedbackMethod.DFR if config.method == "dfr" else FeedbackMethod.NIMA
+    clock = LoopClock(1e-3)
+    pipeline = LeaderPipeline(LeaderConfig(method=method, render=config.render), stamp_ns=lambda _t: time.time_ns())
+    impedance, force = Latest(), Latest()
+    subs = [session.declare_subscriber(keys.impedance(config.arm), lambda s: impedance.put(clock.now_s(), s.payload.to_bytes())),
+            session.declare_subscriber(keys.force(config.arm), lambda s: force.put(clock.now_s(), s.payload.to_bytes()))]
+    presence = _Presence()
+    subs.append(session.liveliness().declare_subscriber(keys.alive(config.arm, "follower"), presence.on_sample, history=True))
+    publisher = session.declare_publisher(keys.motion(config.arm), express=True)
+    token = session.liveliness().declare_token(keys.alive(config.arm, "leader"))
+    if not presence.alive.wait(config.wait_follower_s):
+        for s in subs:
+            s.undeclare()
+        token.undeclare()
+        raise TimeoutError(f"no follower on {keys.alive(config.arm, 'follower')} within {config.wait_follower_s} s")
+    rec_t, rec_force, rec_held, latency_ms = [], [], [], []
+    sent = [0, 0]
+    device.connect()
+    start = clock.now_s()
+    last = start
+    try:
+        while not stop.is_set():
+            t_loop = clock.wait()
+            t = t_loop - start  # scenario time
+            if config.duration_s is not None and t >= config.duration_s:
+                break
+            if presence.lost.is_set():
+                presence.lost.clear()
+                pipeline.on_follower_lost(t)
+            if presence.back.is_set():
+                presence.back.clear()
+                pipeline.on_follower_back()
+            item = impedance.take()
+            if item is not None:
+                pipeline.on_impedance(t, item[1])
+                if pipeline.model_stamp_ns is not None:
+                    latency_ms.append((time.time_ns() - pipeline.model_stamp_ns) / 1e6)
+            item = force.take()
+            if item is not None:
+                pipeline.on_force(t, item[1])
+            if hasattr(device, "step"):  # a simulated device: its physics advance with the loop
+                device.step(max(t_loop - last, 0.0))
+            last = t_loop
+            state = device.read()
+            if grip is not None:
+                state = replace(state, grip=grip(t))
+            rendered, motion = pipeline.step(t, state)
+            device.command(rendered)
+            publisher.put(motion)
+            sent[0] += 1
+            sent[1] += len(motion)
+            if config.record:
+                rec_t.append(time.monotonic())
+                rec_force.append(rendered)
+                rec_held.append(state.held)
+    finally:
+        device.close()
+        token.undeclare()
+        publisher.undeclare()
+        for s in subs:
+            s.undeclare()
+    if config.record:
+        Path(config.record).parent.mkdir(parents=True, exist_ok=True)
+        np.savez(config.record, t_monotonic_s=np.array(rec_t), rendered_n=np.array(rec_force).reshape(-1, 3),
+                 held=np.array(rec_held), scenario_start_monotonic_s=rec_t[0] if rec_t else 0.0)
+    lat = np.array(latency_ms)
+    return {
+        "elapsed_s": clock.now_s() - start,
+        "loop": clock.stats(),
+        "sent": {keys.motion(config.arm): sent},
+        "received": {keys.impedance(config.arm): [impedance.received, impedance.bytes], keys.force(config.arm): [force.received, force.bytes]},
+        "invalid": pipeline.impedance_filter.invalid + pipeline.force_filter.invalid,
+        "dropped": pipeline.impedance_filter.dropped_out_of_order + pipeline.force_filter.dropped_out_of_order,
+        "latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None, "p99": float(np.percentile(lat, 99)) if lat.size else None},
+    }

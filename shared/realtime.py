@@ -1,0 +1,96 @@
+"""A fixed-rate loop clock with measured periods, and newest-only mailboxes for network input.
+
+Service loops are READ → UPDATE → WRITE at a fixed period. ``LoopClock`` sleeps to each deadline
+(never blocking on the network), measures every actual period and counts overruns, ticks that
+started more than one period late. ``Latest`` keeps only the newest payload a subscriber
+delivered (a ring of one), so a slow tick never works through a backlog of stale parameters.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+
+class LoopClock:
+    def __init__(self, period_s: float, history: int = 200_000) -> None:
+        self.period_s = period_s
+        self._start = time.monotonic()
+        self._next = self._start
+        self._last: float | None = None
+        self.periods_s: deque[float] = deque(maxlen=history)
+        self.overruns = 0
+        self.ticks = 0
+
+    def now_s(self) -> float:
+        """Seconds since the loop started."""
+        return time.monotonic() - self._start
+
+    def wait(self) -> float:
+        """Sleep until the next tick; returns its time (seconds since start)."""
+        self._next += self.period_s
+        delay = self._next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        elif -delay > self.period_s:
+            self.overruns += 1
+            self._next = time.monotonic()  # do not try to catch up with a burst of ticks
+        now = time.monotonic()
+        if self._last is not None:
+            self.periods_s.append(now - self._last)
+        self._last = now
+        self.ticks += 1
+        return now - self._start
+
+    def stats(self) -> dict:
+        periods = np.array(self.periods_s) * 1e3
+        if periods.size == 0:
+            return {"period_p50_ms": None, "period_p99_ms": None, "overruns": self.overruns, "ticks": self.ticks}
+        return {"period_p50_ms": float(np.percentile(periods, 50)), "period_p99_ms": float(np.percentile(periods, 99)),
+                "overruns": self.overruns, "ticks": self.ticks}
+
+
+class Latest:
+    """The newest (arrival time, payload) a callback put, taken at most once."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._item: tuple[float, bytes] | None = None
+        self.received = 0
+        self.bytes = 0
+
+    def put(self, arrival_s: float, payload: bytes) -> None:
+        with self._lock:
+            self._item = (arrival_s, payload)
+            self.received += 1
+            self.bytes += len(payload)
+
+    def take(self) -> tuple[float, bytes] | None:
+        with self._lock:
+            item, self._item = self._item, None
+            return item
+
+
+class Inbox:
+    """Every payload a callback put, bounded (the oldest are dropped first), taken in order."""
+
+    def __init__(self, maxlen: int = 256) -> None:
+        self._items: deque[tuple[float, bytes]] = deque(maxlen=maxlen)
+        self._lock = threading.Lock()
+        self.received = 0
+        self.bytes = 0
+
+    def put(self, arrival_s: float, payload: bytes) -> None:
+        with self._lock:
+            self._items.append((arrival_s, payload))
+            self.received += 1
+            self.bytes += len(payload)
+
+    def take_all(self) -> list[tuple[float, bytes]]:
+        with self._lock:
+            items = list(self._items)
+            self._items.clear()
+            return items

@@ -1,0 +1,81 @@
+"""Follower and leader as two real processes over Zenoh on loopback."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nima_app.evaluate import summarize_run
+from nima_app.lab import LabConfig, run_lab
+from nima_app.scenario import PegTransfer
+from nima_app.services_demo import free_port, run_services, summarize
+
+
+@pytest.fixture(scope="module")
+def services_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("services")
+    result = run_services(out, duration_s=10.0, method="nima", seed=0)
+    return result, summarize(result, 10.0)
+
+
+def test_services_render_like_the_lab_for_the_same_seed(services_run) -> None:
+    """The same pipelines in real time over zenoh as in the lab's exact clock.
+
+    Tolerance: the services share two cores in real time, so the leader loop overruns now and
+    then (tens of ticks in 10 s) and sensor samples bunch up after a late tick; measured runs gave
+    0.10–0.15 N of contact error against the lab's 0.087 N. Twice the lab's error plus 0.05 N
+    catches a broken pipeline or wire (IMA-like behaviour is 0.24 N, no feedback 1 N) without
+    failing on scheduling noise.
+    """
+    _, summary = services_run
+    scenario = PegTransfer()
+    lab = summarize_run(run_lab(LabConfig(method="nima", seed=0), scenario), scenario, 0.0)
+    lab_contact = lab["phases"]["contact"]["mae_n"]
+    services_contact = summary["render"]["contact"]["mae_n"]
+    print(f"contact MAE: services {services_contact:.3f} N, lab {lab_contact:.3f} N")
+    assert services_contact <= 2.0 * lab_contact + 0.05
+    assert summary["render"]["free"]["mae_n"] < 0.1
+
+
+def test_services_exchange_valid_messages_only(services_run) -> None:
+    result, summary = services_run
+    follower, leader = result["follower"], result["leader"]
+    assert summary["invalid"] == 0 and leader["dropped"] == 0
+    impedance_key, force_key = "nima/left/impedance", "nima/left/force"
+    sent, nbytes = follower["sent"][impedance_key]
+    received, _ = leader["received"][impedance_key]
+    assert follower["sent"][force_key][0] == 0  # NIMA sends parameters, not forces
+    # One model per 20 sensor samples (100 Hz at 2 kHz), counted in sensor time, not wall time.
+    tared = follower["samples"] - int(0.2 * 2000)
+    assert abs(sent - tared / 20) <= 3
+    assert 0 < received <= sent
+    assert 500 < nbytes / sent < 1200  # one ImpedanceMsg
+    # Every motion message arrives but for the first few, sent while the route was being set up.
+    motion_sent = leader["sent"]["nima/left/motion"][0]
+    assert motion_sent - 50 <= follower["motion_received"] <= motion_sent
+
+
+def test_rendered_force_is_bounded_and_finite(services_run) -> None:
+    result, _ = services_run
+    rendered = np.load(result["paths"]["leader.npz"])["rendered_n"]
+    assert np.all(np.isfinite(rendered))
+    assert np.max(np.linalg.norm(rendered, axis=1)) <= 8.0 + 1e-9
+
+
+def _nima(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "nima_app.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_leader_without_a_follower_stops_with_a_clear_error() -> None:
+    proc = _nima("leader", "--connect", f"tcp/127.0.0.1:{free_port()}", "--wait-follower-s", "1", "--duration-s", "1")
+    assert proc.returncode == 1
+    assert proc.stderr.strip().startswith("nima leader: error: no follower on nima/left/alive/follower")
+
+
+def test_bad_zenoh_configuration_is_a_one_line_error() -> None:
+    proc = _nima("follower", "--cfg", "no-colon-here", "--duration-s", "1")
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1 and "--cfg takes KEY:VALUE" in proc.stderr
