@@ -239,7 +239,8 @@ def _write_stats(args: argparse.Namespace, stats: dict) -> None:
 def cmd_demo(args: argparse.Namespace) -> int:
     from nima_app.services_demo import run_services_demo
 
-    return run_services_demo(duration_s=args.duration_s, method=args.method, seed=args.seed, json_path=args.json, out_dir=Path(args.out))
+    return run_services_demo(duration_s=args.duration_s, method=args.method, seed=args.seed, json_path=args.json,
+                             out_dir=Path(args.out), delay_s=args.delay_s)
 
 
 def parse_delays(text: str) -> tuple[float, ...]:
@@ -342,11 +343,20 @@ def build_parser() -> argparse.ArgumentParser:
         add_zenoh_arguments(p)
         p.set_defaults(func=cmd_follower if role == "follower" else cmd_leader)
 
+    p = sub.add_parser("relay", help="a TCP relay that delays a link (latency injection without netem)",
+                       description="Accepts TCP connections on --listen and relays each to --target, holding every chunk for "
+                                   "--delay-ms (+ uniform jitter) in each direction, order kept. Put it between two zenoh peers.")
+    from nima_app.relay import add_relay_arguments
+
+    add_relay_arguments(p)
+    p.set_defaults(func=lambda a: __import__("nima_app.relay", fromlist=["run_from_args"]).run_from_args(a))
+
     p = sub.add_parser("demo", help="follower and leader as two processes over zenoh on loopback, peg transfer",
                        description="Starts a follower and a leader service as two processes talking over zenoh on loopback, runs "
                                    "the peg-transfer task, stops both and prints message rates, rendering error per phase, the "
                                    "leader loop's period and publish-to-apply latency.")
     p.add_argument("--duration-s", type=_positive, default=10.0, help="task duration (default 10, the whole peg transfer)")
+    p.add_argument("--delay-s", type=_non_negative, default=0.0, help="one-way delay through a relay between the two [s] (default 0)")
     p.add_argument("--method", choices=("nima", "ima", "dfr"), default="nima")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the summary to this file")

@@ -31,19 +31,37 @@ def _command(*args: str) -> list[str]:
     return [sys.executable, "-m", "nima_app.cli", *args]
 
 
+def start_relay(listen_port: int, target_port: int, delay_s: float) -> subprocess.Popen:
+    relay = subprocess.Popen(_command("relay", "--listen", f"127.0.0.1:{listen_port}", "--target", f"127.0.0.1:{target_port}",
+                                      "--delay-ms", str(delay_s * 1e3)), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = relay.stdout.readline()  # printed once listening
+    if not line.startswith("relaying"):
+        relay.kill()
+        raise RuntimeError(f"relay did not start: {relay.stderr.read().strip()[-500:]}")
+    return relay
+
+
 def run_services(out_dir: Path, duration_s: float, method: str, seed: int, port: int | None = None,
-                 follower_extra: tuple[str, ...] = (), leader_extra: tuple[str, ...] = (), timeout_s: float = 120.0) -> dict:
-    """Run both services to completion; returns their statistics and record paths."""
+                 follower_extra: tuple[str, ...] = (), leader_extra: tuple[str, ...] = (), timeout_s: float = 120.0,
+                 delay_s: float = 0.0) -> dict:
+    """Run both services to completion (through a delaying relay if ``delay_s`` > 0); returns
+    their statistics and record paths."""
     out_dir.mkdir(parents=True, exist_ok=True)
     port = port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
+    relay = None
+    leader_endpoint = endpoint
+    if delay_s > 0:
+        relay_port = free_port()
+        relay = start_relay(relay_port, port, delay_s)
+        leader_endpoint = f"tcp/127.0.0.1:{relay_port}"
     paths = {name: out_dir / name for name in ("follower.npz", "leader.npz", "follower.json", "leader.json")}
     follower = subprocess.Popen(_command("follower", "--listen", endpoint, "--method", method, "--seed", str(seed),
                                          "--duration-s", str(duration_s + 3.0), "--record", str(paths["follower.npz"]),
                                          "--stats", str(paths["follower.json"]), *follower_extra),
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        leader = subprocess.run(_command("leader", "--connect", endpoint, "--method", method, "--duration-s", str(duration_s),
+        leader = subprocess.run(_command("leader", "--connect", leader_endpoint, "--method", method, "--duration-s", str(duration_s),
                                          "--record", str(paths["leader.npz"]), "--stats", str(paths["leader.json"]), *leader_extra),
                                 capture_output=True, text=True, timeout=timeout_s)
         if leader.returncode != 0:
@@ -52,19 +70,22 @@ def run_services(out_dir: Path, duration_s: float, method: str, seed: int, port:
         if follower.returncode != 0:
             raise RuntimeError(f"follower failed ({follower.returncode}): {f_err.strip()[-2000:]}")
     finally:
-        if follower.poll() is None:
-            follower.kill()
-            follower.wait()
+        for proc in (follower, relay):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
     return {"follower": json.loads(paths["follower.json"].read_text()), "leader": json.loads(paths["leader.json"].read_text()),
             "paths": {k: str(v) for k, v in paths.items()}}
 
 
-def summarize(result: dict, duration_s: float) -> dict:
+def summarize(result: dict, duration_s: float, delay_s: float = 0.0) -> dict:
+    """Errors compare the force rendered at t with the follower's measurement when the motion
+    sent at t has arrived (t + one-way delay), as ``nima eval`` does."""
     leader = np.load(result["paths"]["leader.npz"])
     follower = np.load(result["paths"]["follower.npz"])
-    t = leader["t_monotonic_s"]
+    t = leader["t_monotonic_s"] + delay_s
     measured = np.column_stack([np.interp(t, follower["t_monotonic_s"], follower["measured_n"][:, i]) for i in range(3)])
-    scenario_t = t - leader["scenario_start_monotonic_s"]
+    scenario_t = leader["t_monotonic_s"] - leader["scenario_start_monotonic_s"]
     phase = PegTransfer().phase_index(scenario_t)
     err = np.linalg.norm(leader["rendered_n"] - measured, axis=1)
     render = {name: {"mae_n": float(err[phase == i].mean()) if np.any(phase == i) else None} for i, name in enumerate(PHASES)}
@@ -74,19 +95,22 @@ def summarize(result: dict, duration_s: float) -> dict:
         elapsed = max(result[side]["elapsed_s"], 1e-9)
         for key, (count, nbytes) in result[side]["sent"].items():
             rates[key] = {"msgs_per_s": count / elapsed, "bytes_per_s": nbytes / elapsed}
-    return {"duration_s": duration_s, "keys": rates, "render": render, "leader_loop": result["leader"]["loop"],
+    return {"duration_s": duration_s, "keys": rates, "render": render,
+            "max_force_n": float(np.max(np.linalg.norm(leader["rendered_n"], axis=1))) if len(t) else 0.0,
+            "max_true_force_n": float(np.max(np.linalg.norm(follower["true_n"], axis=1))) if len(follower["true_n"]) else 0.0,
+            "leader_loop": result["leader"]["loop"],
             "latency_ms": result["leader"]["latency_ms"], "invalid": result["leader"]["invalid"] + result["follower"]["motion_invalid"]}
 
 
 def run_services_demo(duration_s: float = 10.0, method: str = "nima", seed: int = 0, json_path: str | None = None,
-                      out_dir: Path = Path("out/demo")) -> int:
+                      out_dir: Path = Path("out/demo"), delay_s: float = 0.0) -> int:
     try:
-        result = run_services(out_dir, duration_s, method, seed)
+        result = run_services(out_dir, duration_s, method, seed, delay_s=delay_s)
     except (RuntimeError, subprocess.TimeoutExpired) as exc:
         print(f"nima demo: error: {exc}", file=sys.stderr)
         return 1
-    summary = summarize(result, duration_s)
-    print(f"{method} over zenoh on loopback, {duration_s:g} s of peg transfer")
+    summary = summarize(result, duration_s, delay_s)
+    print(f"{method} over zenoh on loopback, {duration_s:g} s of peg transfer, {delay_s * 1e3:g} ms one way")
     for key, r in summary["keys"].items():
         print(f"  {key:24s} {r['msgs_per_s']:8.1f} msg/s {r['bytes_per_s'] / 1e3:8.1f} kB/s")
     print("  rendering MAE [N]: " + ", ".join(f"{p} {v['mae_n']:.3f}" for p, v in summary["render"].items() if v["mae_n"] is not None))
