@@ -115,8 +115,11 @@ class FollowerPipeline:
         return self._motion_filter
 
     def robot_target(self, t_s: float) -> np.ndarray | None:
-        """Tip target in the world frame, or None: hold (no command yet, stale, or clutched)."""
+        """Tip target in the world frame, or None: hold (still taring, no command yet, stale, or
+        clutched)."""
         cmd = self._command
+        if not self.extractor.tared:  # the sensor tares at rest: do not move before it has
+            return None
         if cmd is None or cmd.clutch or t_s - self._command_t_s > self.config.stale_command_s:
             return None
         return self.home_tip_m + np.array(cmd.pos_m)

@@ -50,7 +50,8 @@ class _Presence:
             self.lost.set()
 
 
-def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: threading.Event | None = None) -> dict:
+def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: threading.Event | None = None,
+               on_start=None) -> dict:
     """Run the haptic loop on ``device`` (connected here, closed at the end) until
     ``duration_s`` passes or ``stop`` is set. ``grip(t_s)``, if given, replaces the device's
     gripper reading (a simulated operator's grasp). Returns counters and loop statistics."""
@@ -76,6 +77,8 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     sent = [0, 0]
     device.connect()
     start = clock.now_s()
+    if on_start is not None:
+        on_start()
     last = start
     try:
         while not stop.is_set():

@@ -220,7 +220,8 @@ def cmd_leader(args: argparse.Namespace) -> int:
         try:
             stats = run_leader(session, LeaderServiceConfig(arm=args.arm, method=args.method, duration_s=args.duration_s,
                                                             record=args.record, wait_follower_s=args.wait_follower_s),
-                               device, grip=task.grip)
+                               device, grip=task.grip,
+                               on_start=lambda: print(f"nima leader: follower found, haptic loop running on {args.arm}", flush=True))
         except TimeoutError as exc:
             print(f"nima leader: error: {exc}", file=sys.stderr)
             return 1

@@ -80,8 +80,24 @@ def test_follower_dfr_publishes_forces_at_1khz_and_no_impedance() -> None:
     assert pipe.counters.models == 0
 
 
+def _tared_follower():
+    world, pipe = _follower()
+    _run_follower(world, pipe, pipe.config.tare_s + 0.01)
+    assert pipe.extractor.tared
+    return world, pipe
+
+
+def test_follower_holds_the_arm_until_the_sensor_is_tared() -> None:
+    world, pipe = _follower()
+    pipe.on_motion(0.0, _motion(0, 0.0, (0.004, 0.0, -0.006)))
+    assert pipe.robot_target(0.0) is None  # fresh command, but the sensor is not tared yet
+    _run_follower(world, pipe, pipe.config.tare_s + 0.01)
+    pipe.on_motion(world.t_s, _motion(1, world.t_s, (0.004, 0.0, -0.006)))
+    assert pipe.robot_target(world.t_s) is not None
+
+
 def test_follower_robot_target_follows_commands_goes_stale_and_clutches() -> None:
-    _, pipe = _follower()
+    _, pipe = _tared_follower()
     home = np.array(pipe.config.home_tip_m)
     assert pipe.robot_target(0.0) is None
     assert pipe.robot_target(5.0) is None
@@ -101,7 +117,7 @@ def test_follower_robot_target_follows_commands_goes_stale_and_clutches() -> Non
 
 
 def test_follower_ignores_invalid_and_replayed_motion() -> None:
-    _, pipe = _follower()
+    _, pipe = _tared_follower()
     home = np.array(pipe.config.home_tip_m)
     pipe.on_motion(1.0, _motion(5, 1.0, (0.003, 0.0, 0.0), grip=0.2))
     before = pipe.robot_target(1.0).copy()

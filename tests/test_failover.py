@@ -1,0 +1,63 @@
+"""SIGKILL of the follower mid-contact: the leader fades out smoothly, and resumes after a restart."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from nima_app.services_demo import free_port
+from shared.nima import RenderConfig
+
+KILL_AT_S = 4.2  # scenario time: pressing on the first pad (see nima_app/scenario.py)
+RESTART_AFTER_S = 1.0
+
+
+def _spawn(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "nima_app.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_follower_killed_mid_contact_then_restarted(tmp_path) -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    follower = _spawn("follower", "--listen", endpoint, "--duration-s", "60")
+    leader = _spawn("leader", "--connect", endpoint, "--duration-s", "8.5", "--record", str(tmp_path / "leader.npz"))
+    restarted = None
+    try:
+        line = leader.stdout.readline()
+        assert line.startswith("nima leader: follower found"), leader.stderr.read()
+        start = time.monotonic()
+        time.sleep(max(KILL_AT_S - (time.monotonic() - start), 0.0))
+        killed_at = time.monotonic()
+        os.kill(follower.pid, signal.SIGKILL)
+        follower.wait()
+        time.sleep(RESTART_AFTER_S)
+        restarted_at = time.monotonic()
+        restarted = _spawn("follower", "--listen", endpoint, "--duration-s", "60")
+        assert leader.wait(timeout=60) == 0, leader.stderr.read()
+    finally:
+        for proc in (follower, leader, restarted):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    rec = np.load(tmp_path / "leader.npz")
+    t, force = rec["t_monotonic_s"], np.linalg.norm(rec["rendered_n"], axis=1)
+    render = RenderConfig()
+    at_kill = force[np.searchsorted(t, killed_at) - 1]
+    assert at_kill > 0.2, f"the kill should come while a force is rendered, got {at_kill:.3f} N"
+    # Zero within stale_s + fade_s of the last message (at most one publication, 10 ms, before the kill).
+    gone = (t > killed_at + render.stale_s + render.fade_s + 0.02) & (t < restarted_at)
+    assert np.all(force[gone] == 0.0)
+    # No step on the way down: per tick at most the smooth fade's steepest slope, 1.5 f / fade_s.
+    fading = (t >= killed_at) & (t < restarted_at)
+    steps = np.abs(np.diff(force[fading]))
+    assert steps.max() <= 1.5 * at_kill / render.fade_s * 2e-3 + 0.05
+    # Rendering resumes once the restarted follower has tared and identified again.
+    after = t > restarted_at + 1.5
+    print(f"force at kill {at_kill:.2f} N, largest step while fading {steps.max():.3f} N, "
+          f"zero after {t[fading][np.argmax(force[fading] == 0)] - killed_at:.3f} s, after restart up to {force[after].max():.2f} N")
+    assert np.max(force[after]) > 0.2
