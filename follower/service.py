@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from follower.pipeline import follower_config_for, FollowerPipeline
+from follower.pipeline import FollowerPipeline, follower_config_for
 from follower.tip_force import NominalCompensation
 from follower.world import SurgicalWorld, WorldConfig
 from shared import keys
