@@ -16,7 +16,7 @@ import numpy as np
 
 from shared import protocol
 from shared.motion import MotionConfig, MotionTracker
-from shared.nima import FeedbackMethod, IdentifyConfig, Identifier, ImpedanceModel
+from shared.nima import FeedbackMethod, IdentifyConfig, Identifier, ImpedanceModel, perceptibly_different
 
 
 class MotionSource(str, Enum):
@@ -41,6 +41,14 @@ class FollowerConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     motion_source: MotionSource = MotionSource.COMMAND
     publish_hz: float = 100.0
+    """Rate at which models are identified (and, with ``publish="fixed"``, published)."""
+    publish: str = "fixed"
+    """``fixed``: every model; ``change``: only a model the leader would feel as different from
+    the last one sent (``perceptibly_different``), or after ``keepalive_s`` without one."""
+    jnd_fraction: float = 0.08
+    jnd_floor_n: float = 0.05
+    keepalive_s: float = 0.05
+    """Below the leader's 0.1 s staleness limit, so a quiet link never fades the force."""
     force_hz: float = 1000.0
     """Rate of the measured-force stream (DFR)."""
     stale_command_s: float = 0.1
@@ -53,7 +61,9 @@ class FollowerConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "method", FeedbackMethod(self.method))
         object.__setattr__(self, "motion_source", MotionSource(self.motion_source))
-        for name in ("publish_hz", "force_hz", "stale_command_s", "tare_s"):
+        if self.publish not in ("fixed", "change"):
+            raise ValueError(f"publish must be fixed or change, got {self.publish!r}")
+        for name in ("publish_hz", "force_hz", "stale_command_s", "tare_s", "keepalive_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
 
@@ -73,6 +83,9 @@ def follower_config_for(method: str, identify: IdentifyConfig | None = None, **k
 class FollowerCounters:
     samples: int = 0
     models: int = 0
+    """Models identified."""
+    published: int = 0
+    """Models sent."""
     forces: int = 0
 
 
@@ -98,6 +111,8 @@ class FollowerPipeline:
         self._force_seq = 0
         self.tip_force_n = np.zeros(3)
         self.last_model: ImpedanceModel | None = None
+        self._sent_model: ImpedanceModel | None = None
+        self._sent_t_s = -np.inf
         self.counters = FollowerCounters()
 
     # -- inputs
@@ -157,19 +172,27 @@ class FollowerPipeline:
         self._pending.append((t_s, tracker.unanchored_basis(), self.tip_force_n.copy()))
         if t_s >= self._next_model_s:
             self._next_model_s += 1.0 / cfg.publish_hz * max(1, int((t_s - self._next_model_s) * cfg.publish_hz) + 1)
-            out.append(("impedance", self._publish_model(t_s)))
+            model = self._identify()
+            if (cfg.publish == "fixed" or t_s - self._sent_t_s >= cfg.keepalive_s
+                    or perceptibly_different(model, self._sent_model, cfg.jnd_fraction, cfg.jnd_floor_n)):
+                out.append(("impedance", self._encode_model(t_s, model)))
         return out
 
-    def _publish_model(self, t_s: float) -> bytes:
+    def _identify(self) -> ImpedanceModel:
         t, motion, force = zip(*self._pending)
         self._pending.clear()
         self.identifier.add_batch(np.array(t), np.array(motion), np.array(force))
         model, _ = self.identifier.identify()
         self.last_model = model
+        self.counters.models += 1
+        return model
+
+    def _encode_model(self, t_s: float, model: ImpedanceModel) -> bytes:
         msg = protocol.impedance_msg(model, seq=self._model_seq, stamp_ns=self._stamp_ns(t_s),
                                      window_end_ns=self._stamp_ns(model.window_end_s))
         self._model_seq += 1
-        self.counters.models += 1
+        self.counters.published += 1
+        self._sent_model, self._sent_t_s = model, t_s
         return protocol.encode(msg)
 
 

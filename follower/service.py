@@ -32,6 +32,8 @@ class FollowerServiceConfig:
     """Stop after this long (None: until stopped)."""
     record: str | None = None
     """Write the measured and true tip forces to this .npz file at exit."""
+    publish: str = "fixed"
+    """``fixed``: every model at 100 Hz; ``change``: only perceptible changes, plus a keep-alive."""
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
 
@@ -40,7 +42,8 @@ def run_follower(session, config: FollowerServiceConfig, stop: threading.Event |
     """Run until ``duration_s`` passes or ``stop`` is set; returns counters."""
     stop = stop or threading.Event()
     world = SurgicalWorld(config.world, seed=config.seed)
-    pipeline = FollowerPipeline(follower_config_for(config.method, config.identify, home_tip_m=config.world.home_tip_m),
+    pipeline = FollowerPipeline(follower_config_for(config.method, config.identify, home_tip_m=config.world.home_tip_m,
+                                                    publish=config.publish),
                                 NominalCompensation(config.world.tool_mass_kg, config.world.trocar),
                                 stamp_ns=lambda _t: time.time_ns())
     clock = LoopClock(1e-3)

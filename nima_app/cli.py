@@ -201,7 +201,7 @@ def cmd_follower(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     with session:
         stats = run_follower(session, FollowerServiceConfig(arm=args.arm, method=args.method, seed=args.seed,
-                                                            duration_s=args.duration_s, record=args.record))
+                                                            duration_s=args.duration_s, record=args.record, publish=args.publish))
     _write_stats(args, stats)
     return 0
 
@@ -241,7 +241,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from nima_app.services_demo import run_services_demo
 
     return run_services_demo(duration_s=args.duration_s, method=args.method, seed=args.seed, json_path=args.json,
-                             out_dir=Path(args.out), delay_s=args.delay_s)
+                             out_dir=Path(args.out), delay_s=args.delay_s, publish=args.publish)
 
 
 def parse_delays(text: str) -> tuple[float, ...]:
@@ -339,6 +339,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--stats", help="write counters and loop statistics to this JSON file at exit")
         if role == "follower":
             p.add_argument("--seed", type=int, default=0)
+            p.add_argument("--publish", choices=("fixed", "change"), default="fixed",
+                           help="fixed: every model at 100 Hz; change: only when the leader would feel the difference "
+                                "(force JND 8 %%, 0.05 N near zero), with a 50 ms keep-alive")
         else:
             p.add_argument("--wait-follower-s", type=_positive, default=20.0, help="how long to wait for the follower (default 20)")
         add_zenoh_arguments(p)
@@ -359,6 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration-s", type=_positive, default=10.0, help="task duration (default 10, the whole peg transfer)")
     p.add_argument("--delay-s", type=_non_negative, default=0.0, help="one-way delay through a relay between the two [s] (default 0)")
     p.add_argument("--method", choices=("nima", "ima", "dfr"), default="nima")
+    p.add_argument("--publish", choices=("fixed", "change"), default="fixed", help="the follower's publication mode (default fixed)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the summary to this file")
     p.add_argument("--out", default="out/demo", help="folder for the two services' recordings (default out/demo)")

@@ -34,6 +34,8 @@ class LabConfig:
     jitter_s: float = 0.0
     loss: float = 0.0
     seed: int = 0
+    publish: str = "fixed"
+    """The follower's publication: every model (``fixed``) or perceptible changes (``change``)."""
     world: WorldConfig = field(default_factory=WorldConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
@@ -66,7 +68,7 @@ class LabRun:
 
 
 def follower_config(config: LabConfig) -> FollowerConfig:
-    return follower_config_for(config.method, config.identify, home_tip_m=config.world.home_tip_m)
+    return follower_config_for(config.method, config.identify, home_tip_m=config.world.home_tip_m, publish=config.publish)
 
 
 def run_lab(config: LabConfig, scenario: PegTransfer | None = None,

@@ -103,9 +103,9 @@ def summarize(result: dict, duration_s: float, delay_s: float = 0.0) -> dict:
 
 
 def run_services_demo(duration_s: float = 10.0, method: str = "nima", seed: int = 0, json_path: str | None = None,
-                      out_dir: Path = Path("out/demo"), delay_s: float = 0.0) -> int:
+                      out_dir: Path = Path("out/demo"), delay_s: float = 0.0, publish: str = "fixed") -> int:
     try:
-        result = run_services(out_dir, duration_s, method, seed, delay_s=delay_s)
+        result = run_services(out_dir, duration_s, method, seed, delay_s=delay_s, follower_extra=("--publish", publish))
     except (RuntimeError, subprocess.TimeoutExpired) as exc:
         print(f"nima demo: error: {exc}", file=sys.stderr)
         return 1

@@ -267,3 +267,37 @@ def test_leader_drops_replayed_and_counts_invalid_messages() -> None:
         if k % 10 == 0:  # keep it fresh with newer copies of the same force
             dfr.on_force(k * 1e-3, protocol.encode(protocol.ForceMsg(seq=3 + k, stamp_ns=0, force_n=(0.0, 1.0, 0.0))))
     np.testing.assert_allclose(f, [0.0, 1.0, 0.0], atol=1e-12)
+
+
+# --------------------------------------------------------------------------- change-triggered publication
+
+
+def test_perceptibly_different_follows_the_force_jnd() -> None:
+    from shared.nima import AxisModel, ImpedanceModel, perceptibly_different
+
+    def model(k: float) -> ImpedanceModel:
+        axis = AxisModel(1, np.array([k, 0.0, 0.0]), np.array([-0.005, -0.01, -0.1]), np.zeros(3), -10.0, 10.0, 0.0)
+        return ImpedanceModel(axes=(axis, axis, axis))
+
+    base = model(-1.0)  # 5 N at the edge of the support
+    assert perceptibly_different(base, None)
+    assert not perceptibly_different(model(-1.05), base)  # 5 % stiffer: below an 8 % JND
+    assert perceptibly_different(model(-1.12), base)  # 12 %: felt
+    other_anchor = ImpedanceModel(axes=base.axes, reference_pos_m=np.array([0.0, 0.0, 0.001]))
+    assert perceptibly_different(other_anchor, base)
+
+
+def test_change_triggered_publication_sends_fewer_models_with_a_keepalive() -> None:
+    fixed_world, fixed = _follower()
+    change_world, change = _follower(publish="change")
+    for world, pipe in ((fixed_world, fixed), (change_world, change)):
+        for k in range(2000):  # 1 s: rest, then press into the tissue and hold
+            t = (k + 1) / 2000
+            pos = (0.0, 0.0, -0.010 - 0.004 * min(max(t - 0.3, 0.0) / 0.3, 1.0))
+            pipe.on_motion(t, _motion(k, t, pos))
+    out_fixed = _run_follower(fixed_world, fixed, 1.0)
+    out_change = _run_follower(change_world, change, 1.0)
+    assert fixed.counters.models == change.counters.models
+    sent_change = [t for t, kind, _ in out_change if kind == "impedance"]
+    assert len(sent_change) < len([1 for _, kind, _ in out_fixed if kind == "impedance"])
+    assert np.max(np.diff(sent_change)) <= change.config.keepalive_s + 0.0105  # never quiet for longer
