@@ -290,7 +290,7 @@ def test_perceptibly_different_follows_the_force_jnd() -> None:
 def test_change_triggered_publication_sends_fewer_models_with_a_keepalive() -> None:
     fixed_world, fixed = _follower()
     change_world, change = _follower(publish="change")
-    for world, pipe in ((fixed_world, fixed), (change_world, change)):
+    for pipe in (fixed, change):
         for k in range(2000):  # 1 s: rest, then press into the tissue and hold
             t = (k + 1) / 2000
             pos = (0.0, 0.0, -0.010 - 0.004 * min(max(t - 0.3, 0.0) / 0.3, 1.0))
