@@ -237,6 +237,22 @@ def _write_stats(args: argparse.Namespace, stats: dict) -> None:
         write_atomically(args.stats, lambda h: json.dump(stats, h, indent=2))
 
 
+def cmd_monitor(args: argparse.Namespace) -> int:
+    try:
+        from nima_app.monitor import MonitorConfig, run_monitor
+        import rerun  # noqa: F401
+    except ImportError:
+        print("nima monitor: error: rerun-sdk is not installed: pip install -e '.[viz]'", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    session = _session_or_exit(args, "monitor")
+    if session is None:
+        return EXIT_BAD_INPUT
+    with session:
+        stats = run_monitor(session, MonitorConfig(arm=args.arm, rate_hz=args.rate_hz, duration_s=args.duration_s, rrd=args.rrd))
+    print(f"nima monitor: logged {stats['logged']} frames; received {stats['received']}")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from nima_app.services_demo import run_services_demo
 
@@ -346,6 +362,17 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--wait-follower-s", type=_positive, default=20.0, help="how long to wait for the follower (default 20)")
         add_zenoh_arguments(p)
         p.set_defaults(func=cmd_follower if role == "follower" else cmd_leader)
+
+    p = sub.add_parser("monitor", help="watch an arm's keys from a third process and log them to rerun",
+                       description="Subscribes to nima/<arm>/motion, impedance and force and logs forces (measured and "
+                                   "predicted), the model's order and fit, message rates and the 3-D scene to a rerun viewer "
+                                   "or an .rrd file, at a reduced rate, outside both services' loops.")
+    p.add_argument("--arm", default="left")
+    p.add_argument("--rrd", help="write to this .rrd file instead of spawning a viewer")
+    p.add_argument("--rate-hz", type=_positive, default=50.0, help="logging rate (default 50)")
+    p.add_argument("--duration-s", type=_positive, help="stop after this long (default: until Ctrl-C)")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_monitor)
 
     p = sub.add_parser("relay", help="a TCP relay that delays a link (latency injection without netem)",
                        description="Accepts TCP connections on --listen and relays each to --target, holding every chunk for "

@@ -1,0 +1,109 @@
+"""``nima monitor``: a third process that watches an arm's keys and logs them to rerun.
+
+It subscribes to the arm's motion, impedance and force keys (never touching either service's
+loop), decodes what arrives, and at most ``rate_hz`` times a second logs: the measured force
+(when the follower streams it), the force the newest model predicts for the newest motion, the
+model's order and fit error per axis, message rates per key, and the 3-D scene — the tool shaft
+through the trocar, the tip, the tissue surface and a force arrow. Output goes to an ``.rrd``
+file or a spawned viewer; rerun is imported only here.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared import keys, protocol
+from shared.nima import evaluate, leader_basis
+from shared.realtime import Latest
+
+RCM_M = np.array([0.0, 0.0, 0.12])
+HOME_TIP_M = np.array([0.0, 0.0, 0.010])
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    arm: str = "left"
+    rate_hz: float = 50.0
+    duration_s: float | None = None
+    rrd: str | None = None
+    """Write to this file; without it a viewer is spawned."""
+
+
+def _blueprint(rr):
+    bp = rr.blueprint
+    return bp.Blueprint(bp.Horizontal(
+        bp.Spatial3DView(origin="scene", name="scene"),
+        bp.Vertical(bp.TimeSeriesView(origin="force", name="force [N]"), bp.TimeSeriesView(origin="model", name="model"),
+                    bp.TimeSeriesView(origin="rates", name="messages / s")),
+    ))
+
+
+def run_monitor(session, config: MonitorConfig, stop: threading.Event | None = None) -> dict:
+    import rerun as rr
+
+    stop = stop or threading.Event()
+    rec = rr.RecordingStream(f"nima-monitor-{config.arm}")
+    if config.rrd:
+        rec.save(config.rrd)
+    else:
+        rec.spawn()
+    rec.send_blueprint(_blueprint(rr))
+    boxes = {name: Latest() for name in ("motion", "impedance", "force")}
+    key_of = {"motion": keys.motion(config.arm), "impedance": keys.impedance(config.arm), "force": keys.force(config.arm)}
+    subs = [session.declare_subscriber(key_of[name], lambda s, b=box: b.put(time.monotonic(), s.payload.to_bytes()))
+            for name, box in boxes.items()]
+    start = time.monotonic()
+    period = 1.0 / config.rate_hz
+    motion = model = measured = None
+    last_counts = {name: 0 for name in boxes}
+    logged = 0
+    rec.log("scene/tissue", rr.Boxes3D(centers=[[0.0, 0.0, -0.01]], half_sizes=[[0.06, 0.06, 0.01]], colors=[[200, 120, 120]]), static=True)
+    rec.log("scene/trocar", rr.Points3D([RCM_M], radii=0.004, colors=[[80, 80, 80]]), static=True)
+    try:
+        while not stop.is_set():
+            now = time.monotonic() - start
+            if config.duration_s is not None and now >= config.duration_s:
+                break
+            for name, box in boxes.items():
+                item = box.take()
+                if item is None:
+                    continue
+                try:
+                    if name == "motion":
+                        motion = protocol.decode(item[1], protocol.MotionMsg)
+                    elif name == "impedance":
+                        model = protocol.impedance_model(protocol.decode(item[1], protocol.ImpedanceMsg))
+                    else:
+                        measured = protocol.decode(item[1], protocol.ForceMsg)
+                except protocol.ProtocolError:
+                    continue
+            rec.set_time("time", duration=now)
+            if measured is not None:
+                rec.log("force/measured", rr.Scalars(list(measured.force_n)))
+            if motion is not None and model is not None:
+                kin = np.stack([np.array(motion.pos_m), np.array(motion.vel_m_s), np.zeros(3)])
+                predicted = evaluate(model, leader_basis(model, kin, np.zeros((3, 3))))
+                rec.log("force/predicted", rr.Scalars(list(predicted)))
+                for i, axis in enumerate("xyz"):
+                    rec.log(f"model/order/{axis}", rr.Scalars(float(model.axes[i].order)))
+                    rec.log(f"model/fit_rmse_n/{axis}", rr.Scalars(model.axes[i].fit_rmse_n))
+            if motion is not None:
+                tip = HOME_TIP_M + np.array(motion.pos_m)
+                rec.log("scene/shaft", rr.LineStrips3D([[RCM_M + 2.0 * (RCM_M - tip) * 0.25, tip]], radii=0.0015))
+                rec.log("scene/tip", rr.Points3D([tip], radii=0.002, colors=[[40, 160, 40]]))
+                force = np.array(measured.force_n) if measured is not None else (predicted if model is not None else np.zeros(3))
+                rec.log("scene/force", rr.Arrows3D(origins=[tip], vectors=[0.005 * force], colors=[[220, 60, 60]]))
+            for name, box in boxes.items():
+                rec.log(f"rates/{name}", rr.Scalars((box.received - last_counts[name]) * config.rate_hz))
+                last_counts[name] = box.received
+            logged += 1
+            time.sleep(max(period - ((time.monotonic() - start) - now), 0.0))
+    finally:
+        for s in subs:
+            s.undeclare()
+        rec.flush()
+    return {"logged": logged, "received": {key_of[n]: b.received for n, b in boxes.items()}}
