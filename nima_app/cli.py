@@ -193,15 +193,32 @@ def _session_or_exit(args: argparse.Namespace, prog: str):
         return None
 
 
+def _service_config(args: argparse.Namespace, cls, section: str, flags: dict):
+    """Defaults < the TOML file's [section] < --set overrides < explicit flags."""
+    from shared.config import apply_overrides, build, load_toml
+
+    data = load_toml(args.config_file).get(section, {}) if args.config_file else {}
+    data = apply_overrides(data, args.set)
+    data.update({k: v for k, v in flags.items() if v is not None})
+    return build(cls, data, section)
+
+
 def cmd_follower(args: argparse.Namespace) -> int:
     from follower.service import FollowerServiceConfig, run_follower
+    from shared.config import ConfigError
 
+    try:
+        config = _service_config(args, FollowerServiceConfig, "follower",
+                                 {"arm": args.arm, "method": args.method, "seed": args.seed, "duration_s": args.duration_s,
+                                  "record": args.record, "publish": args.publish})
+    except ConfigError as exc:
+        print(f"nima follower: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     session = _session_or_exit(args, "follower")
     if session is None:
         return EXIT_BAD_INPUT
     with session:
-        stats = run_follower(session, FollowerServiceConfig(arm=args.arm, method=args.method, seed=args.seed,
-                                                            duration_s=args.duration_s, record=args.record, publish=args.publish))
+        stats = run_follower(session, config)
     _write_stats(args, stats)
     return 0
 
@@ -211,6 +228,15 @@ def cmd_leader(args: argparse.Namespace) -> int:
     from leader.service import LeaderServiceConfig, run_leader
     from nima_app.scenario import PegTransfer
 
+    from shared.config import ConfigError
+
+    try:
+        config = _service_config(args, LeaderServiceConfig, "leader",
+                                 {"arm": args.arm, "method": args.method, "duration_s": args.duration_s, "record": args.record,
+                                  "wait_follower_s": args.wait_follower_s})
+    except ConfigError as exc:
+        print(f"nima leader: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     session = _session_or_exit(args, "leader")
     if session is None:
         return EXIT_BAD_INPUT
@@ -218,9 +244,7 @@ def cmd_leader(args: argparse.Namespace) -> int:
     device = SimHapticDevice(SimDeviceConfig(), SimOperatorHand(HandConfig(), task.path))
     with session:
         try:
-            stats = run_leader(session, LeaderServiceConfig(arm=args.arm, method=args.method, duration_s=args.duration_s,
-                                                            record=args.record, wait_follower_s=args.wait_follower_s),
-                               device, grip=task.grip,
+            stats = run_leader(session, config, device, grip=task.grip,
                                on_start=lambda: print(f"nima leader: follower found, haptic loop running on {args.arm}", flush=True))
         except TimeoutError as exc:
             print(f"nima leader: error: {exc}", file=sys.stderr)
@@ -348,18 +372,21 @@ def build_parser() -> argparse.ArgumentParser:
     for role, helptext in (("follower", "the follower service: simulated arm, sensor and tissue; identification; publishing"),
                            ("leader", "the leader service: simulated console at 1 kHz, local rendering, motion commands")):
         p = sub.add_parser(role, help=helptext, description=helptext + ". Runs until --duration-s passes or Ctrl-C.")
-        p.add_argument("--arm", default="left", help="arm name, namespaces the keys: nima/<arm>/... (default left)")
-        p.add_argument("--method", choices=("nima", "ima", "dfr"), default="nima")
+        p.add_argument("--arm", help="arm name, namespaces the keys: nima/<arm>/... (default left)")
+        p.add_argument("--method", choices=("nima", "ima", "dfr"), help="feedback method (default nima)")
         p.add_argument("--duration-s", type=_positive, help="stop after this long (default: run until stopped)")
+        p.add_argument("--config-file", help=f"a TOML file; its [{role}] table sets this service's configuration")
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override one setting, dotted path and TOML value, e.g. --set identify.window_s=0.5 (repeatable)")
         p.add_argument("--record", help="write this side's force series to an .npz file at exit")
         p.add_argument("--stats", help="write counters and loop statistics to this JSON file at exit")
         if role == "follower":
-            p.add_argument("--seed", type=int, default=0)
-            p.add_argument("--publish", choices=("fixed", "change"), default="fixed",
+            p.add_argument("--seed", type=int)
+            p.add_argument("--publish", choices=("fixed", "change"),
                            help="fixed: every model at 100 Hz; change: only when the leader would feel the difference "
-                                "(force JND 8 %%, 0.05 N near zero), with a 50 ms keep-alive")
+                                "(force JND 8 %%, 0.05 N near zero), with a 50 ms keep-alive (default fixed)")
         else:
-            p.add_argument("--wait-follower-s", type=_positive, default=20.0, help="how long to wait for the follower (default 20)")
+            p.add_argument("--wait-follower-s", type=_positive, help="how long to wait for the follower (default 20)")
         add_zenoh_arguments(p)
         p.set_defaults(func=cmd_follower if role == "follower" else cmd_leader)
 
