@@ -110,6 +110,9 @@ def run_services_demo(duration_s: float = 10.0, method: str = "nima", seed: int 
         print(f"nima demo: error: {exc}", file=sys.stderr)
         return 1
     summary = summarize(result, duration_s, delay_s)
+    from nima_app.pingpong import measure
+
+    summary["zenoh_pingpong_ms"] = measure(f"tcp/127.0.0.1:{free_port()}")
     print(f"{method} over zenoh on loopback, {duration_s:g} s of peg transfer, {delay_s * 1e3:g} ms one way")
     for key, r in summary["keys"].items():
         print(f"  {key:24s} {r['msgs_per_s']:8.1f} msg/s {r['bytes_per_s'] / 1e3:8.1f} kB/s")
@@ -118,7 +121,9 @@ def run_services_demo(duration_s: float = 10.0, method: str = "nima", seed: int 
     print(f"  leader loop: period p50 {loop['period_p50_ms']:.3f} ms, p99 {loop['period_p99_ms']:.3f} ms, overruns {loop['overruns']}")
     lat = summary["latency_ms"]
     if lat["p50"] is not None:
-        print(f"  impedance publish -> apply: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms")
+        floor = summary["zenoh_pingpong_ms"]
+        print(f"  impedance publish -> apply: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms "
+              f"(bare zenoh ping-pong, one way, same run: p50 {floor['p50']:.3f} ms, p99 {floor['p99']:.3f} ms)")
     if json_path:
         from nima_app.recording_csv import write_atomically
 

@@ -79,3 +79,11 @@ def test_bad_zenoh_configuration_is_a_one_line_error() -> None:
     proc = _nima("follower", "--cfg", "no-colon-here", "--duration-s", "1")
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1 and "--cfg takes KEY:VALUE" in proc.stderr
+
+
+def test_bare_zenoh_pingpong_floor_is_measured() -> None:
+    from nima_app.pingpong import measure
+
+    floor = measure(f"tcp/127.0.0.1:{free_port()}", count=200)
+    assert floor["count"] >= 190  # every ping answered but for a rare 1 s timeout
+    assert 0 < floor["p50"] <= floor["p99"]
