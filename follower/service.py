@@ -21,6 +21,7 @@ from follower.world import SurgicalWorld, WorldConfig
 from shared import keys
 from shared.nima import IdentifyConfig
 from shared.realtime import Inbox, LoopClock
+from shared.status import RateMeter, status_message
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,9 @@ def run_follower(session, config: FollowerServiceConfig, stop: threading.Event |
     subscriber = session.declare_subscriber(keys.motion(config.arm), lambda s: inbox.put(clock.now_s(), s.payload.to_bytes()))
     publishers = {kind: session.declare_publisher(key, express=True) for kind, key in
                   (("impedance", keys.impedance(config.arm)), ("force", keys.force(config.arm)))}
+    status_pub = session.declare_publisher(keys.status(config.arm))
+    meter = RateMeter()
+    next_status, status_seq, histogram = 0.0, 0, [0] * 5
     sent = {kind: [0, 0] for kind in publishers}
     token = session.liveliness().declare_token(keys.alive(config.arm, "follower"))
     record_t, record_measured, record_true = [], [], []
@@ -62,6 +66,14 @@ def run_follower(session, config: FollowerServiceConfig, stop: threading.Event |
                 break
             for arrival, payload in inbox.take_all():
                 pipeline.on_motion(arrival, payload)
+                meter.count("motion_in", len(payload))
+            if t >= next_status:  # health at 2 Hz, outside the sample loop
+                next_status = t + 0.5
+                meter.set_total("loop", clock.ticks, 0)
+                state = "holding" if pipeline.robot_target(world.t_s) is None else "ok"
+                status_pub.put(status_message(status_seq, time.time_ns(), "follower", state, meter.rates(t), histogram,
+                                              pipeline.motion_filter.dropped_out_of_order, pipeline.motion_filter.invalid))
+                status_seq += 1
             due = int(t * config.world.rate_hz)
             while samples < due:
                 world.command_tip(pipeline.robot_target(world.t_s))
@@ -73,6 +85,10 @@ def run_follower(session, config: FollowerServiceConfig, stop: threading.Event |
                     publishers[kind].put(payload)
                     sent[kind][0] += 1
                     sent[kind][1] += len(payload)
+                    meter.count(kind, len(payload))
+                    if kind == "impedance":
+                        for n in pipeline.last_model.orders:
+                            histogram[n - 1] += 1
                 if config.record:
                     record_t.append(time.monotonic())
                     record_measured.append(pipeline.tip_force_n.copy())
@@ -81,6 +97,7 @@ def run_follower(session, config: FollowerServiceConfig, stop: threading.Event |
         world.command_tip(None)
         token.undeclare()
         subscriber.undeclare()
+        status_pub.undeclare()
         for p in publishers.values():
             p.undeclare()
     if config.record:

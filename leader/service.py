@@ -21,6 +21,7 @@ from leader.pipeline import LeaderConfig, LeaderPipeline
 from shared import keys
 from shared.nima import FeedbackMethod, RenderConfig
 from shared.realtime import Latest, LoopClock
+from shared.status import RateMeter, status_message
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,9 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     presence = _Presence()
     subs.append(session.liveliness().declare_subscriber(keys.alive(config.arm, "follower"), presence.on_sample, history=True))
     publisher = session.declare_publisher(keys.motion(config.arm), express=True)
+    status_pub = session.declare_publisher(keys.status(config.arm))
+    meter = RateMeter()
+    next_status, status_seq = 0.0, 0
     token = session.liveliness().declare_token(keys.alive(config.arm, "leader"))
     if not presence.alive.wait(config.wait_follower_s):
         for s in subs:
@@ -111,6 +115,18 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
             publisher.put(motion)
             sent[0] += 1
             sent[1] += len(motion)
+            if t >= next_status:  # health at 2 Hz
+                next_status = t + 0.5
+                meter.set_total("motion", *sent)
+                meter.set_total("impedance_in", impedance.received, impedance.bytes)
+                meter.set_total("force_in", force.received, force.bytes)
+                meter.set_total("loop", clock.ticks, 0)
+                fresh = pipeline.model is not None or method is FeedbackMethod.DFR
+                status_pub.put(status_message(status_seq, time.time_ns(), "leader", "ok" if fresh and presence.alive.is_set() else "stale",
+                                              meter.rates(t),
+                                              dropped=pipeline.impedance_filter.dropped_out_of_order + pipeline.force_filter.dropped_out_of_order,
+                                              invalid=pipeline.impedance_filter.invalid + pipeline.force_filter.invalid))
+                status_seq += 1
             if config.record:
                 rec_t.append(time.monotonic())
                 rec_force.append(rendered)
@@ -119,6 +135,7 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
         device.close()
         token.undeclare()
         publisher.undeclare()
+        status_pub.undeclare()
         for s in subs:
             s.undeclare()
     if config.record:

@@ -18,7 +18,7 @@ import numpy as np
 
 from shared import keys, protocol
 from shared.nima import evaluate, leader_basis
-from shared.realtime import Latest
+from shared.realtime import Inbox, Latest
 
 RCM_M = np.array([0.0, 0.0, 0.12])
 HOME_TIP_M = np.array([0.0, 0.0, 0.010])
@@ -38,7 +38,7 @@ def _blueprint(rr):
     return bp.Blueprint(bp.Horizontal(
         bp.Spatial3DView(origin="scene", name="scene"),
         bp.Vertical(bp.TimeSeriesView(origin="force", name="force [N]"), bp.TimeSeriesView(origin="model", name="model"),
-                    bp.TimeSeriesView(origin="rates", name="messages / s")),
+                    bp.TimeSeriesView(origin="rates", name="messages / s"), bp.TimeSeriesView(origin="health", name="loop health")),
     ))
 
 
@@ -54,8 +54,10 @@ def run_monitor(session, config: MonitorConfig, stop: threading.Event | None = N
     rec.send_blueprint(_blueprint(rr))
     boxes = {name: Latest() for name in ("motion", "impedance", "force")}
     key_of = {"motion": keys.motion(config.arm), "impedance": keys.impedance(config.arm), "force": keys.force(config.arm)}
+    statuses = Inbox()
     subs = [session.declare_subscriber(key_of[name], lambda s, b=box: b.put(time.monotonic(), s.payload.to_bytes()))
             for name, box in boxes.items()]
+    subs.append(session.declare_subscriber(keys.status(config.arm), lambda s: statuses.put(time.monotonic(), s.payload.to_bytes())))
     start = time.monotonic()
     period = 1.0 / config.rate_hz
     motion = model = measured = None
@@ -100,6 +102,15 @@ def run_monitor(session, config: MonitorConfig, stop: threading.Event | None = N
             for name, box in boxes.items():
                 rec.log(f"rates/{name}", rr.Scalars((box.received - last_counts[name]) * config.rate_hz))
                 last_counts[name] = box.received
+            for _, payload in statuses.take_all():  # each side's own health report
+                try:
+                    status = protocol.decode(payload, protocol.StatusMsg)
+                except protocol.ProtocolError:
+                    continue
+                for name, value in status.rates_hz.items():
+                    if not name.endswith("_bytes"):
+                        rec.log(f"health/{status.role}/{name}_hz", rr.Scalars(value))
+                rec.log(f"health/{status.role}/invalid", rr.Scalars(float(status.invalid)))
             logged += 1
             time.sleep(max(period - ((time.monotonic() - start) - now), 0.0))
     finally:

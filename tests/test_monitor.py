@@ -46,7 +46,11 @@ def test_monitor_writes_the_arms_series_to_an_rrd(tmp_path) -> None:
                 values.setdefault(path, []).extend(x for row in batch.column(name).to_pylist() if row for x in row)
     for entity in ("/force/predicted", "/model/order/z", "/rates/motion", "/scene/tip", "/scene/shaft", "/scene/force"):
         assert rows.get(entity, 0) > 20, f"{entity}: {rows.get(entity, 0)} rows; have {sorted(rows)}"
+    for entity in ("/health/leader/loop_hz", "/health/follower/loop_hz", "/health/follower/impedance_hz"):
+        assert rows.get(entity, 0) >= 3, f"{entity}: {rows.get(entity, 0)} rows"
     orders = np.array(values["/model/order/z"])
     assert np.all((orders >= 1) & (orders <= 5))
     assert np.max(values["/rates/motion"]) > 500  # the leader's 1 kHz stream, counted per second
     assert np.all(np.isfinite(values["/force/predicted"]))
+    assert 200 < np.max(values["/health/leader/loop_hz"]) < 1100  # the leader reports its ~1 kHz loop (a content check)
+    assert 20 < np.max(values["/health/follower/impedance_hz"]) < 200  # and the follower its ~100 Hz models
