@@ -277,6 +277,17 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_tfe(args: argparse.Namespace) -> int:
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        print("nima train-tfe: error: torch is not installed: pip install -e '.[train]'", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    from nima_app.train_tfe import run_train_tfe
+
+    return run_train_tfe(args.out, args.json, args.data, args.quick, args.seed)
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from nima_app.services_demo import run_services_demo
 
@@ -389,6 +400,17 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--wait-follower-s", type=_positive, help="how long to wait for the follower (default 20)")
         add_zenoh_arguments(p)
         p.set_defaults(func=cmd_follower if role == "follower" else cmd_leader)
+
+    p = sub.add_parser("train-tfe", help="train the tip-force extractor network (torch) and export it for the follower",
+                       description="Trains the thesis' TFE (7 inputs: sensor force + quaternion; 11 x 64 ReLU; 3 outputs) on the "
+                                   "simulated experiment or a recording, exports it for numpy inference, and reports test and "
+                                   "no-contact errors beside a physics baseline.")
+    p.add_argument("--out", required=True, help="model file to write (.npz)")
+    p.add_argument("--json", help="write the report to this file")
+    p.add_argument("--data", help="a recording CSV (fx_robot_n,...,qw,qx,qy,qz,fx_tip_n,...) instead of the simulated experiment")
+    p.add_argument("--quick", action="store_true", help="8 000 samples and at most 60 epochs (a few minutes at most)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_train_tfe)
 
     p = sub.add_parser("monitor", help="watch an arm's keys from a third process and log them to rerun",
                        description="Subscribes to nima/<arm>/motion, impedance and force and logs forces (measured and "

@@ -44,3 +44,91 @@ def frame_with_z_axis(z_axis: np.ndarray) -> np.ndarray:
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return np.column_stack([x, y, z])
+
+
+# --------------------------------------------------------------------------- IMU angles, quaternion
+# continuity, frame calibration (thesis §2.3.2 eq. 1–2 = §3.3.3 eq. 24–25; §3.3.4 eq. 32–37)
+
+
+def imu_roll_pitch(acc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Roll α and pitch β [rad] from an accelerometer reading at rest (thesis eq. 24–25).
+
+    α = atan2(a_y, a_z), β = atan2(−a_x, √(a_y² + a_z²)). ``acc`` has shape (..., 3); the result
+    has shape (...) each (floats for a single reading). At rest an accelerometer measures the
+    specific force −g, i.e. +9.81 m/s² *up* in its own frame; for a frame with yaw–pitch–roll
+    R = R_z(γ) R_y(β) R_x(α) that reading is |g| (−sin β, sin α cos β, cos α cos β), which the two
+    formulas invert exactly (β ∈ [−π/2, π/2]). Yaw is not observable from gravity.
+    """
+    a = np.asarray(acc, dtype=float)
+    if a.shape[-1] != 3:
+        raise ValueError(f"accelerations must have shape (..., 3), got {a.shape}")
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    roll = np.arctan2(ay, az)
+    pitch = np.arctan2(-ax, np.sqrt(ay * ay + az * az))
+    if a.ndim == 1:
+        return float(roll), float(pitch)
+    return roll, pitch
+
+
+def continuous_quaternions(quats: np.ndarray) -> np.ndarray:
+    """Quaternions (n, 4) of a recording with the sign ambiguity q ≡ −q resolved along it.
+
+    Each quaternion is negated as a whole when its dot product with the previous, already fixed
+    one is negative, so consecutive samples are on the same hemisphere and a network or filter
+    fed with them sees no artificial jumps. (The thesis' appendix flips component by component,
+    which does not give a quaternion of the same rotation; this keeps every rotation unchanged.)
+    The first quaternion keeps its sign. A zero dot product (a 180° step) keeps the sign.
+    """
+    q = np.array(quats, dtype=float)
+    if q.ndim != 2 or q.shape[1] != 4:
+        raise ValueError(f"quaternions must have shape (n, 4), got {q.shape}")
+    if len(q) < 2:
+        return q
+    # sign of q_i·q_{i-1} on the raw data; the fixed q_i = q_i · Π_{j≤i} s_j (the product keeps
+    # the already-applied flips of the predecessors), so no Python loop is needed.
+    dots = np.einsum("ij,ij->i", q[1:], q[:-1])
+    signs = np.where(dots < 0.0, -1.0, 1.0)
+    q[1:] *= np.cumprod(signs)[:, None]
+    return q
+
+
+def kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The proper rotation R minimising Σ |R a_i − b_i|², and the RMS residual per axis of R a − b.
+
+    ``a`` and ``b`` are (n, 3) pairs of the same vectors (e.g. forces) seen in two frames, so that
+    b ≈ R a: with a = forces of the tip sensor S_T and b = the same forces seen by the robot's
+    sensor S_R, R is ^{S_R}R_{S_T} of thesis eq. 33 (which the thesis finds by optimising three
+    Euler angles, eq. 35–37; the SVD gives the global optimum in closed form). No centring: the
+    vectors are free forces, not points. The determinant correction makes det R = +1 even when
+    the best orthogonal fit would be a reflection. Needs at least two non-parallel vectors.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 3 or a.shape != b.shape:
+        raise ValueError(f"kabsch needs two (n, 3) arrays of the same shape, got {a.shape} and {b.shape}")
+    if len(a) < 2:
+        raise ValueError("kabsch needs at least two vector pairs")
+    h = a.T @ b  # Σ a_i b_i^T
+    u, _, vt = np.linalg.svd(h)
+    d = 1.0 if np.linalg.det(vt.T @ u.T) >= 0.0 else -1.0
+    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    residual = np.sqrt(np.mean((a @ rot.T - b) ** 2, axis=0))
+    return rot, residual
+
+
+def rotation_angle(rot: np.ndarray) -> float:
+    """Angle [rad] of a rotation matrix (e.g. of R_est R_trueᵀ, to compare two rotations)."""
+    c = (np.trace(np.asarray(rot, dtype=float)) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def gravity_in_sensor_frame(quat_wxyz: np.ndarray) -> np.ndarray:
+    """Unit vector of gravity (world −z) in the frame whose orientation is ``quat_wxyz``.
+
+    Accepts (4,) or (n, 4) and returns (3,) or (n, 3). The accelerometer of an IMU in that frame
+    reads −|g| times this vector at rest.
+    """
+    q = np.asarray(quat_wxyz, dtype=float)
+    if q.ndim == 1:
+        return -matrix_from_quat(q)[2, :]
+    return np.array([-matrix_from_quat(qi)[2, :] for qi in q])

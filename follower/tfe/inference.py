@@ -1,0 +1,235 @@
+"""The exported tip-force extractor and its forward pass in numpy (no torch at run time).
+
+Export format: one ``.npz`` archive (read with ``allow_pickle=False``) holding
+
+    format          "nima-tfe"
+    format_version  1
+    n_layers        number of affine layers L (hidden layers + 1)
+    W0 … W{L-1}     layer weights, shape (out, in), torch's ``nn.Linear`` layout, float64
+    b0 … b{L-1}     layer biases, shape (out,)
+    x_mean, x_std   input normalisation, shape (7,):   x_n = (x − x_mean) / x_std
+    y_mean, y_std   output normalisation, shape (3,):  y = y_n · y_std + y_mean
+    config_json     the training configuration (``TFEConfig`` as JSON), for the record
+
+The network is y_n = W{L-1} · relu(… relu(W0 · x_n + b0) …) + b{L-1}. ``NumpyTFE`` folds the
+normalisations into the first and the last layer and the biases into the matrices once, at
+load, so that a single-sample prediction is two numpy calls per layer into preallocated
+buffers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+FORMAT_NAME = "nima-tfe"
+FORMAT_VERSION = 1
+N_INPUTS = 7
+"""F_robot (3, N, sensor frame) and the end-effector quaternion (w, x, y, z)."""
+N_OUTPUTS = 3
+"""F_tip (3, N)."""
+
+
+def _array(name: str, value: Any, ndim: int) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"TFE model: {name} is not numeric") from None
+    if arr.ndim != ndim:
+        raise ValueError(f"TFE model: {name} has {arr.ndim} dimension(s), expected {ndim}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"TFE model: {name} has non-finite values")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class TFEParams:
+    """The exported network: what ``save_model`` writes and ``NumpyTFE`` runs.
+
+    Validated on construction (ValueError naming the offending array)."""
+
+    weights: tuple[np.ndarray, ...]
+    """(out, in) per affine layer; the first takes 7 inputs, the last gives 3 outputs."""
+    biases: tuple[np.ndarray, ...]
+    x_mean: np.ndarray
+    x_std: np.ndarray
+    y_mean: np.ndarray
+    y_std: np.ndarray
+    config: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if len(self.weights) == 0:
+            raise ValueError("TFE model: no layers")
+        if len(self.weights) != len(self.biases):
+            raise ValueError(f"TFE model: {len(self.weights)} weight matrices but {len(self.biases)} bias vectors")
+        ws = tuple(_array(f"W{i}", w, 2) for i, w in enumerate(self.weights))
+        bs = tuple(_array(f"b{i}", b, 1) for i, b in enumerate(self.biases))
+        width = N_INPUTS
+        for i, (w, b) in enumerate(zip(ws, bs)):
+            if w.shape[1] != width:
+                raise ValueError(f"TFE model: W{i} has shape {w.shape}, expected ({w.shape[0]}, {width}) "
+                                 f"to take the previous layer's {width} outputs")
+            if b.shape != (w.shape[0],):
+                raise ValueError(f"TFE model: b{i} has shape {b.shape}, expected ({w.shape[0]},)")
+            width = w.shape[0]
+        if width != N_OUTPUTS:
+            raise ValueError(f"TFE model: the last layer gives {width} outputs, expected {N_OUTPUTS}")
+        object.__setattr__(self, "weights", ws)
+        object.__setattr__(self, "biases", bs)
+        for name, n in (("x_mean", N_INPUTS), ("x_std", N_INPUTS), ("y_mean", N_OUTPUTS), ("y_std", N_OUTPUTS)):
+            arr = _array(name, getattr(self, name), 1)
+            if arr.shape != (n,):
+                raise ValueError(f"TFE model: {name} has shape {arr.shape}, expected ({n},)")
+            if name.endswith("std") and not np.all(arr > 0):
+                raise ValueError(f"TFE model: {name} must be positive")
+            object.__setattr__(self, name, arr)
+        object.__setattr__(self, "config", dict(self.config))
+
+    @property
+    def hidden_sizes(self) -> tuple[int, ...]:
+        return tuple(w.shape[0] for w in self.weights[:-1])
+
+
+def save_model(path: str | Path, params: TFEParams) -> None:
+    """Write ``params`` to ``path`` (an ``.npz`` archive, written atomically; the name is kept
+    as given, no suffix is added)."""
+    path = Path(path)
+    arrays: dict[str, np.ndarray] = {
+        "format": np.array(FORMAT_NAME),
+        "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
+        "n_layers": np.array(len(params.weights), dtype=np.int64),
+        "x_mean": params.x_mean, "x_std": params.x_std,
+        "y_mean": params.y_mean, "y_std": params.y_std,
+        "config_json": np.array(json.dumps(dict(params.config), sort_keys=True)),
+    }
+    for i, (w, b) in enumerate(zip(params.weights, params.biases)):
+        arrays[f"W{i}"] = w
+        arrays[f"b{i}"] = b
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            np.savez(handle, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_params(path: str | Path) -> TFEParams:
+    """Read and validate a file written by ``save_model``; ValueError saying what is wrong."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            data = {key: archive[key] for key in archive.files}
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        raise ValueError(f"{path}: not a TFE model file (cannot read it as .npz: {exc})") from None
+    if not isinstance(data, dict):  # np.load gives an ndarray for a bare .npy file
+        raise ValueError(f"{path}: not a TFE model file")
+
+    def scalar(key: str) -> Any:
+        if key not in data:
+            raise ValueError(f"{path}: not a TFE model file (no '{key}' entry)")
+        if data[key].shape != ():
+            raise ValueError(f"{path}: '{key}' is not a scalar")
+        return data[key].item()
+
+    if scalar("format") != FORMAT_NAME:
+        raise ValueError(f"{path}: not a TFE model file (format {scalar('format')!r})")
+    version = scalar("format_version")
+    if version != FORMAT_VERSION:
+        raise ValueError(f"{path}: TFE format version {version}, this code reads version {FORMAT_VERSION}")
+    n_layers = scalar("n_layers")
+    if not isinstance(n_layers, int) or n_layers < 1:
+        raise ValueError(f"{path}: bad layer count {n_layers!r}")
+    required = [f"W{i}" for i in range(n_layers)] + [f"b{i}" for i in range(n_layers)]
+    required += ["x_mean", "x_std", "y_mean", "y_std"]
+    missing = [key for key in required if key not in data]
+    if missing:
+        raise ValueError(f"{path}: TFE model file lacks {', '.join(missing)}")
+    try:
+        config = json.loads(scalar("config_json"))
+    except (TypeError, json.JSONDecodeError):
+        raise ValueError(f"{path}: config_json is not valid JSON") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{path}: config_json is not a JSON object")
+    try:
+        return TFEParams(
+            weights=tuple(data[f"W{i}"] for i in range(n_layers)),
+            biases=tuple(data[f"b{i}"] for i in range(n_layers)),
+            x_mean=data["x_mean"], x_std=data["x_std"], y_mean=data["y_mean"], y_std=data["y_std"],
+            config=config,
+        )
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+class NumpyTFE:
+    """The TFE forward pass in numpy.
+
+    ``predict`` takes one sample (7,) → (3,) or a batch (n, 7) → (n, 3), raw units in and out
+    (N and quaternion; N). The single-sample path reuses buffers owned by the instance, so one
+    instance must not be shared between threads calling ``predict`` concurrently.
+    """
+
+    def __init__(self, params: TFEParams) -> None:
+        self.params = params
+        ws = [np.array(w, dtype=np.float64) for w in params.weights]
+        bs = [np.array(b, dtype=np.float64) for b in params.biases]
+        # Fold x_n = (x − μx)/σx into the first layer, y = y_n σy + μy into the last one.
+        inv = 1.0 / params.x_std
+        bs[0] = bs[0] - ws[0] @ (params.x_mean * inv)
+        ws[0] = ws[0] * inv[None, :]
+        ws[-1] = ws[-1] * params.y_std[:, None]
+        bs[-1] = bs[-1] * params.y_std + params.y_mean
+        self._w = [np.ascontiguousarray(w) for w in ws]
+        self._b = bs
+        # Augmented matrices [W | b] and buffers [h, 1] for the single-sample path.
+        self._wb = [np.ascontiguousarray(np.hstack([w, b[:, None]])) for w, b in zip(ws, bs)]
+        self._bufs = []
+        for width in [N_INPUTS] + [w.shape[0] for w in ws[:-1]]:
+            buf = np.zeros(width + 1)
+            buf[-1] = 1.0
+            self._bufs.append(buf)
+        self._out = np.zeros(N_OUTPUTS)
+        self._in_view = self._bufs[0][:N_INPUTS]
+        # (matrix, input buffer, output view, relu?) per layer
+        self._steps = []
+        for i, wb in enumerate(self._wb):
+            last = i == len(self._wb) - 1
+            dest = self._out if last else self._bufs[i + 1][: wb.shape[0]]
+            self._steps.append((wb, self._bufs[i], dest, not last))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "NumpyTFE":
+        return cls(load_params(path))
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape == (N_INPUTS,):
+            self._in_view[:] = x
+            dot, maximum = np.dot, np.maximum
+            for wb, src, dest, relu in self._steps:
+                dot(wb, src, out=dest)
+                if relu:
+                    maximum(dest, 0.0, out=dest)
+            return self._out.copy()
+        if x.ndim == 2 and x.shape[1] == N_INPUTS:
+            h = x
+            last = len(self._w) - 1
+            for i, (w, b) in enumerate(zip(self._w, self._b)):
+                h = h @ w.T
+                h += b
+                if i < last:
+                    np.maximum(h, 0.0, out=h)
+            return h
+        raise ValueError(f"TFE input must have shape ({N_INPUTS},) or (n, {N_INPUTS}), got {x.shape}")

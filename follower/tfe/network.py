@@ -1,0 +1,276 @@
+"""Training the tip-force extractor with torch (thesis §3.3.4); the only module importing torch.
+
+7 inputs [F_robot (3), q (4)] → ``hidden_layers`` × ``hidden_units`` ReLU → 3 linear outputs,
+MSE loss, Adam, mini-batches of 32, inputs and outputs normalised with the training split's
+mean and standard deviation, a seeded 68/17/15 split into training, validation and test sets,
+up to 1000 epochs with early stopping on the validation loss (the best epoch's weights are
+restored). The result is exported to ``inference.TFEParams`` for the numpy forward pass.
+
+Losses are MSE in normalised output units (each tip-force axis divided by its training-split
+standard deviation), evaluated full-batch at the end of every epoch for both the training and
+the validation split; entry 0 of the history is the untrained network.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from follower.tfe.inference import N_INPUTS, N_OUTPUTS, TFEParams
+
+STD_FLOOR = 1e-8
+
+
+@dataclass(frozen=True)
+class TFEConfig:
+    hidden_units: int = 64
+    hidden_layers: int = 11
+    learning_rate: float = 1e-3
+    batch_size: int = 32
+    max_epochs: int = 1000
+    patience: int = 30
+    """Stop when the validation loss has not improved for this many epochs."""
+    seed: int = 0
+    split: tuple[float, float, float] = (0.68, 0.17, 0.15)
+    """Fractions for training, validation and test."""
+
+    def __post_init__(self) -> None:
+        for name in ("hidden_units", "hidden_layers", "batch_size", "max_epochs", "patience"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"TFEConfig.{name} must be a positive integer, got {value!r}")
+        if not (isinstance(self.learning_rate, (int, float)) and np.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"TFEConfig.learning_rate must be positive, got {self.learning_rate!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"TFEConfig.seed must be a non-negative integer, got {self.seed!r}")
+        split = tuple(float(f) for f in self.split)
+        if len(split) != 3 or not all(np.isfinite(f) and f > 0 for f in split):
+            raise ValueError(f"TFEConfig.split must be three positive fractions, got {self.split!r}")
+        if abs(sum(split) - 1.0) > 1e-9:
+            raise ValueError(f"TFEConfig.split must sum to 1, got {sum(split):.6g}")
+        object.__setattr__(self, "split", split)
+
+
+@dataclass(frozen=True)
+class Split:
+    train: np.ndarray
+    val: np.ndarray
+    test: np.ndarray
+
+
+@dataclass(frozen=True)
+class LossHistory:
+    train: np.ndarray
+    """(epochs_run + 1,) training MSE (normalised units); entry 0 before any update."""
+    val: np.ndarray
+    """(epochs_run + 1,) validation MSE (normalised units)."""
+
+    @property
+    def best_epoch(self) -> int:
+        """The epoch with the lowest validation loss (its weights are the ones kept)."""
+        return int(np.argmin(self.val))
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    params: TFEParams
+    """The exported network (best epoch), for ``inference.save_model`` / ``NumpyTFE``."""
+    model: "TFEModule"
+    """The torch network with the best weights, raw units in and out, in eval mode."""
+    history: LossHistory
+    split: Split
+    epochs_run: int
+    best_epoch: int
+    wall_time_s: float
+
+
+def build_mlp(config: TFEConfig) -> nn.Sequential:
+    """7 → hidden_layers × hidden_units ReLU → 3 (float32, He-initialised, biases zero)."""
+    layers: list[nn.Module] = []
+    width = N_INPUTS
+    for _ in range(config.hidden_layers):
+        linear = nn.Linear(width, config.hidden_units)
+        nn.init.kaiming_normal_(linear.weight, nonlinearity="relu")
+        nn.init.zeros_(linear.bias)
+        layers += [linear, nn.ReLU()]
+        width = config.hidden_units
+    out = nn.Linear(width, N_OUTPUTS)
+    nn.init.xavier_uniform_(out.weight)
+    nn.init.zeros_(out.bias)
+    layers.append(out)
+    return nn.Sequential(*layers)
+
+
+class TFEModule(nn.Module):
+    """The MLP between the normalisations: raw [F_robot, q] in, raw F_tip [N] out."""
+
+    def __init__(self, mlp: nn.Sequential, x_mean: np.ndarray, x_std: np.ndarray,
+                 y_mean: np.ndarray, y_std: np.ndarray) -> None:
+        super().__init__()
+        self.mlp = mlp
+        for name, value in (("x_mean", x_mean), ("x_std", x_std), ("y_mean", y_mean), ("y_std", y_std)):
+            self.register_buffer(name, torch.as_tensor(np.asarray(value), dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.mlp((x - self.x_mean) / self.x_std) * self.y_std + self.y_mean
+
+
+def export_params(model: TFEModule, config: TFEConfig | None = None) -> TFEParams:
+    linears = [m for m in model.mlp if isinstance(m, nn.Linear)]
+    as_np = lambda t: t.detach().cpu().double().numpy().copy()  # noqa: E731
+    return TFEParams(
+        weights=tuple(as_np(m.weight) for m in linears),
+        biases=tuple(as_np(m.bias) for m in linears),
+        x_mean=as_np(model.x_mean), x_std=as_np(model.x_std),
+        y_mean=as_np(model.y_mean), y_std=as_np(model.y_std),
+        config=dataclasses.asdict(config) if config is not None else {},
+    )
+
+
+def split_indices(n: int, fractions: tuple[float, float, float], seed: int) -> Split:
+    """A seeded permutation cut into training, validation and test (each non-empty)."""
+    if n < 3:
+        raise ValueError(f"need at least 3 samples to split, got {n}")
+    perm = np.random.default_rng(seed).permutation(n)
+    n_train = max(1, int(round(fractions[0] * n)))
+    n_val = max(1, int(round(fractions[1] * n)))
+    if n_train + n_val >= n:
+        n_train = max(1, n - n_val - 1)
+    return Split(perm[:n_train], perm[n_train:n_train + n_val], perm[n_train + n_val:])
+
+
+def _check_data(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != N_INPUTS:
+        raise ValueError(f"x must have shape (n, {N_INPUTS}) [F_robot, q], got {x.shape}")
+    if y.shape != (len(x), N_OUTPUTS):
+        raise ValueError(f"y must have shape ({len(x)}, {N_OUTPUTS}) [F_tip], got {y.shape}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError("x and y must be finite")
+    return x, y
+
+
+class _TorchState:
+    """Deterministic, few-threaded torch for the duration of a training run; restored after."""
+
+    def __init__(self, threads: int = 1) -> None:
+        self.threads = threads
+
+    def __enter__(self) -> None:
+        self._threads = torch.get_num_threads()
+        self._det = torch.are_deterministic_algorithms_enabled()
+        self._warn = torch.is_deterministic_algorithms_warn_only_enabled()
+        torch.set_num_threads(self.threads)
+        torch.use_deterministic_algorithms(True, warn_only=True)
+
+    def __exit__(self, *exc) -> None:
+        torch.set_num_threads(self._threads)
+        torch.use_deterministic_algorithms(self._det, warn_only=self._warn)
+
+
+def train(x: np.ndarray, y: np.ndarray, config: TFEConfig = TFEConfig(),
+          progress: Callable[[int, float, float], None] | None = None) -> TrainResult:
+    """Train the TFE on x (n, 7) = [F_robot, q] → y (n, 3) = F_tip.
+
+    ``progress(epoch, train_loss, val_loss)`` is called after every epoch (1-based). The same
+    data and seed give the same history and weights."""
+    x, y = _check_data(x, y)
+    start = time.perf_counter()
+    split = split_indices(len(x), config.split, config.seed)
+    x_mean, y_mean = x[split.train].mean(axis=0), y[split.train].mean(axis=0)
+    x_std = np.maximum(x[split.train].std(axis=0), STD_FLOOR)
+    y_std = np.maximum(y[split.train].std(axis=0), STD_FLOOR)
+    as_t = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    xn, yn = as_t((x - x_mean) / x_std), as_t((y - y_mean) / y_std)
+    x_tr, y_tr = xn[split.train], yn[split.train]
+    x_va, y_va = xn[split.val], yn[split.val]
+
+    with _TorchState(threads=1):
+        torch.manual_seed(config.seed)
+        gen = torch.Generator().manual_seed(config.seed)
+        mlp = build_mlp(config)
+        optimiser = torch.optim.Adam(mlp.parameters(), lr=config.learning_rate)
+        loss_fn = nn.MSELoss()
+
+        def evaluate() -> tuple[float, float]:
+            mlp.eval()
+            with torch.no_grad():
+                tr = float(loss_fn(mlp(x_tr), y_tr))
+                va = float(loss_fn(mlp(x_va), y_va))
+            mlp.train()
+            return tr, va
+
+        tr0, va0 = evaluate()
+        train_hist, val_hist = [tr0], [va0]
+        best_val, best_epoch, best_state = va0, 0, copy.deepcopy(mlp.state_dict())
+        n_train = len(x_tr)
+        epoch = 0
+        for epoch in range(1, config.max_epochs + 1):
+            order = torch.randperm(n_train, generator=gen)
+            for i in range(0, n_train, config.batch_size):
+                idx = order[i:i + config.batch_size]
+                optimiser.zero_grad(set_to_none=True)
+                loss = loss_fn(mlp(x_tr[idx]), y_tr[idx])
+                loss.backward()
+                optimiser.step()
+            tr, va = evaluate()
+            train_hist.append(tr)
+            val_hist.append(va)
+            if progress is not None:
+                progress(epoch, tr, va)
+            if va < best_val:
+                best_val, best_epoch, best_state = va, epoch, copy.deepcopy(mlp.state_dict())
+            elif epoch - best_epoch >= config.patience:
+                break
+        mlp.load_state_dict(best_state)
+        mlp.eval()
+
+    model = TFEModule(mlp, x_mean, x_std, y_mean, y_std).eval()
+    history = LossHistory(np.array(train_hist), np.array(val_hist))
+    return TrainResult(
+        params=export_params(model, config),
+        model=model,
+        history=history,
+        split=split,
+        epochs_run=epoch,
+        best_epoch=best_epoch,
+        wall_time_s=time.perf_counter() - start,
+    )
+
+
+def torch_predict(model: TFEModule, x: np.ndarray) -> np.ndarray:
+    """The torch model on raw inputs (n, 7) or (7,), float64 numpy out."""
+    with torch.no_grad():
+        return model(torch.as_tensor(np.asarray(x), dtype=torch.float32)).double().numpy()
+
+
+def plot_loss_curve(history: LossHistory, path: str | Path, title: str = "TFE training") -> None:
+    """Training and validation loss per epoch, log scale, best epoch marked (thesis Fig. 3.10)."""
+    from matplotlib.figure import Figure  # no pyplot: renders with Agg, leaves the backend alone
+
+    epochs = np.arange(len(history.train))
+    best = history.best_epoch
+    fig = Figure(figsize=(7, 4.2), dpi=110)
+    ax = fig.add_subplot()
+    ax.plot(epochs, history.train, label="training", color="tab:blue", lw=1.3)
+    ax.plot(epochs, history.val, label="validation", color="tab:orange", lw=1.3)
+    ax.axvline(best, color="0.4", ls="--", lw=1)
+    ax.plot([best], [history.val[best]], "o", color="tab:red",
+            label=f"best epoch {best} (val {history.val[best]:.3g})")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE (normalised units)")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(Path(path))

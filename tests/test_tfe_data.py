@@ -1,0 +1,76 @@
+"""The TFE data sets, the physics baseline, and nima train-tfe end to end (quick)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from follower.tfe.baseline import PhysicsBaseline
+from follower.tfe.dataset import TFEDataset, load_csv, save_csv, simulate
+
+
+@pytest.fixture(scope="module")
+def data() -> TFEDataset:
+    return simulate(samples=6000, seed=0)
+
+
+def test_simulated_experiment_has_contact_and_free_motion(data) -> None:
+    assert data.x.shape == (6000, 7) and data.y.shape == (6000, 3)
+    contact = np.linalg.norm(data.y, axis=1) > 0.05
+    assert 0.2 < contact.mean() < 0.8
+    assert np.allclose(np.linalg.norm(data.x[:, 3:], axis=1), 1.0)
+    assert np.all(np.einsum("ij,ij->i", data.x[1:, 3:], data.x[:-1, 3:]) > 0)  # sign-continuous quaternions
+
+
+def test_no_contact_experiment_has_no_tip_force() -> None:
+    free = simulate(samples=1000, seed=0, contact=False, path_seed=5)
+    assert np.all(free.y == 0.0)
+
+
+def test_physics_baseline_recovers_the_rig_and_its_mass(data) -> None:
+    from follower.world import SurgicalWorld
+
+    n = len(data)
+    base = PhysicsBaseline.fit(data.x[: n // 2], data.y[: n // 2], data.tip_vel_m_s[: n // 2])
+    err = np.abs(base.predict(data.x[n // 2 :], data.tip_vel_m_s[n // 2 :]) - data.y[n // 2 :])
+    assert np.all(err.mean(axis=0) < 3 * 0.03)  # at the sensor noise (0.03 N per axis)
+    assert base.mass_kg == pytest.approx(SurgicalWorld(seed=0).tool_mass_kg, rel=0.02)
+
+
+def test_csv_round_trip_and_errors(data, tmp_path) -> None:
+    path = tmp_path / "rec.csv"
+    small = TFEDataset(data.x[:50], data.y[:50], data.tip_vel_m_s[:50])
+    save_csv(path, small)
+    back = load_csv(path)
+    np.testing.assert_allclose(back.x, small.x, rtol=1e-8)
+    np.testing.assert_allclose(back.y, small.y, rtol=1e-8, atol=1e-12)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("fx_robot_n,fy_robot_n\n1,2\n")
+    with pytest.raises(ValueError, match="missing column"):
+        load_csv(bad)
+    header = path.read_text().splitlines()[0]
+    bad.write_text(header + "\n" + ",".join(["oops"] + ["0"] * (header.count(",") )) + "\n")
+    with pytest.raises(ValueError, match="row 2"):
+        load_csv(bad)
+
+
+def test_train_tfe_quick_end_to_end(tmp_path) -> None:
+    pytest.importorskip("torch")
+    model, report = tmp_path / "tfe.npz", tmp_path / "tfe.json"
+    proc = subprocess.run([sys.executable, "-m", "nima_app.cli", "train-tfe", "--quick", "--out", str(model), "--json", str(report)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads(report.read_text())
+    assert r["samples"] == 8000 and 1 <= r["epochs"] <= 60
+    for block in (r["test"], r["baseline"]["test"]):
+        assert len(block["mae_n"]) == len(block["maxae_n"]) == len(block["rmse_n"]) == 3
+    assert max(r["test"]["mae_n"]) < 0.2  # well below the 1–4 N contact forces it extracts
+    assert len(r["no_contact"]["mae_n"]) == 3
+    assert model.with_suffix(".loss.png").exists()
+    from follower.tfe.inference import NumpyTFE
+
+    assert NumpyTFE.load(model).predict(np.zeros(7) + np.array([0, 0, -7.8, 1, 0, 0, 0])).shape == (3,)
