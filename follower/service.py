@@ -35,8 +35,32 @@ class FollowerServiceConfig:
     """Write the measured and true tip forces to this .npz file at exit."""
     publish: str = "fixed"
     """``fixed``: every model at 100 Hz; ``change``: only perceptible changes, plus a keep-alive."""
+    extractor: str = "nominal"
+    """``nominal`` (tare, nominal weight and friction), ``gravity`` (a fitted gravity model in
+    ``gravity_model``, nominal friction) or ``tfe`` (the network in ``tfe_model``)."""
+    gravity_model: str | None = None
+    tfe_model: str | None = None
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
+
+
+def make_extractor(config: FollowerServiceConfig):
+    """The tip-force extractor the configuration names; ValueError if its file is missing."""
+    if config.extractor == "nominal":
+        return NominalCompensation(config.world.tool_mass_kg, config.world.trocar)
+    if config.extractor == "gravity":
+        from follower.gravity import GravityCompensation, GravityModel
+
+        if not config.gravity_model:
+            raise ValueError("extractor 'gravity' needs gravity_model (a file written by GravityModel.save)")
+        return GravityCompensation(GravityModel.load(config.gravity_model), config.world.trocar)
+    if config.extractor == "tfe":
+        from follower.tfe.extractor import TFEExtractor
+
+        if not config.tfe_model:
+            raise ValueError("extractor 'tfe' needs tfe_model (train one with nima train-tfe)")
+        return TFEExtractor.load(config.tfe_model)
+    raise ValueError(f"extractor must be nominal, gravity or tfe, got {config.extractor!r}")
 
 
 def run_follower(session, config: FollowerServiceConfig, stop: threading.Event | None = None) -> dict:
@@ -45,7 +69,7 @@ def run_follower(session, config: FollowerServiceConfig, stop: threading.Event |
     world = SurgicalWorld(config.world, seed=config.seed)
     pipeline = FollowerPipeline(follower_config_for(config.method, config.identify, home_tip_m=config.world.home_tip_m,
                                                     publish=config.publish),
-                                NominalCompensation(config.world.tool_mass_kg, config.world.trocar),
+                                make_extractor(config),
                                 stamp_ns=lambda _t: time.time_ns())
     clock = LoopClock(1e-3)
     inbox = Inbox()

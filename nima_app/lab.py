@@ -36,6 +36,11 @@ class LabConfig:
     seed: int = 0
     publish: str = "fixed"
     """The follower's publication: every model (``fixed``) or perceptible changes (``change``)."""
+    extractor: str = "nominal"
+    """Tip force from the sensor: ``nominal`` (offset, weight and friction removed with nominal
+    parameters), ``tfe`` (the network in ``tfe_model``) or ``true`` (the world's noise-free tip
+    force, to measure what extraction costs)."""
+    tfe_model: str | None = None
     world: WorldConfig = field(default_factory=WorldConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
@@ -71,11 +76,43 @@ def follower_config(config: LabConfig) -> FollowerConfig:
     return follower_config_for(config.method, config.identify, home_tip_m=config.world.home_tip_m, publish=config.publish)
 
 
+class _TrueTipForce:
+    """An oracle extractor for the lab: the world's noise-free tip force."""
+
+    tared = True
+
+    def __init__(self, world: SurgicalWorld) -> None:
+        self.world = world
+
+    def add_tare_sample(self, raw_n, quat_wxyz) -> None:
+        pass
+
+    def finish_tare(self) -> None:
+        pass
+
+    def extract(self, raw_n, quat_wxyz, tip_vel_m_s):
+        return self.world.tip_force_n.copy()
+
+
+def _extractor(config: LabConfig, world: SurgicalWorld):
+    if config.extractor == "nominal":
+        return NominalCompensation(config.world.tool_mass_kg, config.world.trocar)
+    if config.extractor == "true":
+        return _TrueTipForce(world)
+    if config.extractor == "tfe":
+        if not config.tfe_model:
+            raise ValueError("extractor 'tfe' needs tfe_model (train one with nima train-tfe)")
+        from follower.tfe.extractor import TFEExtractor
+
+        return TFEExtractor.load(config.tfe_model)
+    raise ValueError(f"extractor must be nominal, tfe or true, got {config.extractor!r}")
+
+
 def run_lab(config: LabConfig, scenario: PegTransfer | None = None,
             progress: Callable[[float], None] | None = None) -> LabRun:
     scenario = scenario or PegTransfer()
     world = SurgicalWorld(config.world, seed=config.seed)
-    follower = FollowerPipeline(follower_config(config), NominalCompensation(config.world.tool_mass_kg, config.world.trocar))
+    follower = FollowerPipeline(follower_config(config), _extractor(config, world))
     method = FeedbackMethod.DFR if config.method == "dfr" else FeedbackMethod.NIMA
     leader = LeaderPipeline(LeaderConfig(method=method, render=config.render))
     device = SimHapticDevice(config.device, SimOperatorHand(config.hand, scenario.path))

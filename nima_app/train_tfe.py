@@ -63,7 +63,14 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
         baseline = PhysicsBaseline.fit(dataset.x[train_idx], dataset.y[train_idx], dataset.tip_vel_m_s[train_idx])
         report["baseline"] = {"test": error_metrics(baseline.predict(dataset.x[test], dataset.tip_vel_m_s[test]), dataset.y[test]),
                               "mass_kg": baseline.mass_kg}
-    if not data:  # the no-contact experiment on the same simulated rig, another path
+    if not data:
+        # The random split's test samples sit between training samples of the same trajectory;
+        # a second contact experiment on the same rig along another path shows generalisation.
+        other = simulate(samples=2_000 if quick else 5_000, seed=seed, contact=True, path_seed=seed + 98)
+        report["new_path"] = error_metrics(model.predict(other.x), other.y)
+        if baseline is not None:
+            report["baseline"]["new_path"] = error_metrics(baseline.predict(other.x, other.tip_vel_m_s), other.y)
+        # The no-contact experiment on the same simulated rig, another path.
         free = simulate(samples=2_000 if quick else 5_000, seed=seed, contact=False, path_seed=seed + 99)
         report["no_contact"] = {"mae_n": error_metrics(model.predict(free.x), free.y)["mae_n"]}
         if baseline is not None:
@@ -78,11 +85,14 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     fmt = lambda v: "/".join(f"{x:.3f}" for x in v)  # noqa: E731
     print(f"TFE: {report['samples']} samples, {report['epochs']} epochs (best {report['best_epoch']}), {report['wall_time_s']:.0f} s")
     print(f"  test MAE x/y/z {fmt(report['test']['mae_n'])} N, MaxAE {fmt(report['test']['maxae_n'])} N, RMSE {fmt(report['test']['rmse_n'])} N")
+    if "new_path" in report:
+        print(f"  another path on the same rig: MAE {fmt(report['new_path']['mae_n'])} N")
     if "no_contact" in report:
         print(f"  no contact MAE {fmt(report['no_contact']['mae_n'])} N")
     if "baseline" in report:
         b = report["baseline"]
         print(f"  physics baseline: test MAE {fmt(b['test']['mae_n'])} N" +
+              (f", another path {fmt(b['new_path']['mae_n'])} N" if "new_path" in b else "") +
               (f", no contact {fmt(b['no_contact']['mae_n'])} N" if "no_contact" in b else ""))
     print(f"wrote {out} and {plot}" + (f" and {json_path}" if json_path else ""))
     return 0

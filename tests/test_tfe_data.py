@@ -74,3 +74,35 @@ def test_train_tfe_quick_end_to_end(tmp_path) -> None:
     from follower.tfe.inference import NumpyTFE
 
     assert NumpyTFE.load(model).predict(np.zeros(7) + np.array([0, 0, -7.8, 1, 0, 0, 0])).shape == (3,)
+
+
+def test_tfe_extractor_keeps_quaternion_signs_continuous(tmp_path) -> None:
+    from follower.tfe.extractor import TFEExtractor
+    from follower.tfe.inference import TFEParams, save_model
+
+    rng = np.random.default_rng(0)
+    sizes = [7, 8, 3]
+    params = TFEParams(weights=[rng.normal(size=(sizes[i + 1], sizes[i])) for i in range(2)],
+                       biases=[rng.normal(size=sizes[i + 1]) for i in range(2)],
+                       x_mean=np.zeros(7), x_std=np.ones(7), y_mean=np.zeros(3), y_std=np.ones(3), config={})
+    save_model(tmp_path / "m.npz", params)
+    ex = TFEExtractor.load(tmp_path / "m.npz")
+    assert ex.tared
+    q = np.array([0.99, 0.1, 0.0, 0.0]) / np.linalg.norm([0.99, 0.1, 0.0, 0.0])
+    raw = np.array([0.1, 0.2, -7.0])
+    first = ex.extract(raw, q, np.zeros(3))
+    flipped = ex.extract(raw, -q, np.zeros(3))  # the same rotation with the other sign
+    np.testing.assert_allclose(first, flipped)
+
+
+def test_follower_service_extractor_choice(tmp_path) -> None:
+    from follower.service import FollowerServiceConfig, make_extractor
+    from follower.tip_force import NominalCompensation
+
+    assert isinstance(make_extractor(FollowerServiceConfig()), NominalCompensation)
+    with pytest.raises(ValueError, match="needs tfe_model"):
+        make_extractor(FollowerServiceConfig(extractor="tfe"))
+    with pytest.raises(ValueError, match="needs gravity_model"):
+        make_extractor(FollowerServiceConfig(extractor="gravity"))
+    with pytest.raises(ValueError, match="must be nominal"):
+        make_extractor(FollowerServiceConfig(extractor="magic"))

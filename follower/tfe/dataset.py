@@ -52,7 +52,7 @@ def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: 
     sim = SurgicalWorld(world_cfg, seed=seed)
     rng = np.random.default_rng(seed + 1000 if path_seed is None else path_seed)
     home = np.array(world_cfg.home_tip_m)
-    low_z = -0.006 if contact else 0.003
+    low_z = -0.010 if contact else 0.003
     steps_per_segment = int(segment_s * world_cfg.rate_hz)
     x, y, v = [], [], []
     start = home.copy()
@@ -60,7 +60,7 @@ def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: 
     while len(x) < samples:
         target = np.array([rng.uniform(-0.04, 0.04), rng.uniform(-0.04, 0.04), rng.uniform(low_z, 0.03)])
         if contact and rng.random() < 0.5:
-            target[2] = rng.uniform(-0.006, -0.001)  # half the segments press into the tissue
+            target[2] = rng.uniform(-0.010, -0.001)  # half the segments press in, up to ~6 N
         for j in range(steps_per_segment):
             s = smootherstep((j + 1) / steps_per_segment)
             sim.command_tip(start + s * (target - start))
