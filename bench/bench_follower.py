@@ -1,0 +1,65 @@
+"""The follower pipeline's cost per 2 kHz sensor sample, against its 500 µs budget.
+
+    python bench/bench_follower.py [--tfe MODEL.npz] [--seconds 6]
+
+Drives the simulated arm into the tissue and back (commands as the leader would send them) and
+times ``FollowerPipeline.step`` alone — tip-force extraction, the sample's motion basis, and
+every 20th sample the identification and encoding of a model — with the nominal compensation
+and, given a model, the TFE network. Printed, never asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from follower.pipeline import FollowerPipeline, follower_config_for
+from follower.tip_force import NominalCompensation
+from follower.world import SurgicalWorld, WorldConfig
+from shared import protocol
+
+BUDGET_US = 500.0
+
+
+def run(extractor_name: str, extractor, seconds: float) -> np.ndarray:
+    cfg = WorldConfig()
+    world = SurgicalWorld(cfg, seed=0)
+    pipe = FollowerPipeline(follower_config_for("nima", home_tip_m=cfg.home_tip_m), extractor)
+    costs = []
+    n = int(seconds * cfg.rate_hz)
+    for k in range(n):
+        t = (k + 1) / cfg.rate_hz
+        if k % 2 == 0:  # a 1 kHz motion command: press 0..6 mm at 0.5 Hz
+            depth = 0.003 * (1 - np.cos(np.pi * t))
+            msg = protocol.MotionMsg(seq=k // 2, stamp_ns=int(t * 1e9), pos_m=(0.0, 0.0, -0.010 - depth), vel_m_s=(0.0, 0.0, 0.0),
+                                     quat_wxyz=(1.0, 0.0, 0.0, 0.0), grip=0.0, clutch=False, held=True)
+            pipe.on_motion(t, protocol.encode(msg))
+        world.command_tip(pipe.robot_target(t))
+        world.step()
+        raw, robot = world.read_sensor()
+        t0 = time.perf_counter_ns()
+        pipe.step(world.t_s, raw, robot)
+        costs.append((time.perf_counter_ns() - t0) / 1e3)
+    c = np.array(costs[int(0.5 * cfg.rate_hz):])  # after the tare
+    print(f"{extractor_name:8s} per sample: mean {c.mean():6.1f} µs, median {np.median(c):6.1f} µs, p99 {np.percentile(c, 99):7.1f} µs, "
+          f"max {c.max():7.1f} µs; mean is {c.mean() / BUDGET_US:.0%} of the {BUDGET_US:.0f} µs budget")
+    return c
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--tfe", help="a model from nima train-tfe")
+    parser.add_argument("--seconds", type=float, default=6.0)
+    args = parser.parse_args()
+    cfg = WorldConfig()
+    run("nominal", NominalCompensation(cfg.tool_mass_kg, cfg.trocar), args.seconds)
+    if args.tfe:
+        from follower.tfe.extractor import TFEExtractor
+
+        run("tfe", TFEExtractor.load(args.tfe), args.seconds)
+
+
+if __name__ == "__main__":
+    main()
