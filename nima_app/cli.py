@@ -277,6 +277,30 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate_gravity(args: argparse.Namespace) -> int:
+    from follower.gravity import GravityModel, calibration_manoeuvre
+    from follower.world import SurgicalWorld
+
+    world = SurgicalWorld(seed=args.seed)  # the simulated rig; a real arm plugs in here by configuration
+    fit_data = calibration_manoeuvre(world, duration_s=args.duration_s, seed=args.path_seed)
+    check = calibration_manoeuvre(world, duration_s=max(args.duration_s / 2, 2.0), seed=args.path_seed + 1)
+    model = GravityModel.fit(fit_data.roll, fit_data.pitch, fit_data.raw_n, args.columns)
+    residual = check.raw_n - model.predict(check.roll, check.pitch)
+    try:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        model.save(args.out)
+    except OSError as exc:
+        print(f"nima calibrate: error: cannot write {args.out}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    mae = np.mean(np.abs(residual), axis=0)
+    print(f"gravity model ({args.columns} columns) from {len(fit_data.raw_n)} readings at rest; "
+          f"roll {np.degrees(fit_data.roll.min()):.0f}..{np.degrees(fit_data.roll.max()):.0f} deg, "
+          f"pitch {np.degrees(fit_data.pitch.min()):.0f}..{np.degrees(fit_data.pitch.max()):.0f} deg")
+    print(f"  residual on {len(check.raw_n)} held-out readings: MAE x/y/z {mae[0]:.4f}/{mae[1]:.4f}/{mae[2]:.4f} N")
+    print(f"wrote {args.out}")
+    return 0
+
+
 def cmd_train_tfe(args: argparse.Namespace) -> int:
     try:
         import torch  # noqa: F401
@@ -400,6 +424,19 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--wait-follower-s", type=_positive, help="how long to wait for the follower (default 20)")
         add_zenoh_arguments(p)
         p.set_defaults(func=cmd_follower if role == "follower" else cmd_leader)
+
+    p = sub.add_parser("calibrate", help="calibrate the follower's sensor: the gravity and offset model",
+                       description="Runs the calibration manoeuvre (contact-free poses covering the workspace's orientations, "
+                                   "readings at rest) on the simulated arm, fits the gravity/offset model of thesis eq. 26-31 by "
+                                   "least squares, reports its residual on held-out poses and writes it for the follower "
+                                   "(extractor = \"gravity\").")
+    p.add_argument("what", choices=("gravity",))
+    p.add_argument("--out", required=True, help="model file to write (JSON)")
+    p.add_argument("--columns", type=int, choices=(5, 7), default=7, help="5: sin/cos of roll and pitch and 1; 7: plus their products (default)")
+    p.add_argument("--duration-s", type=_positive, default=20.0, help="length of the manoeuvre (default 20)")
+    p.add_argument("--seed", type=int, default=0, help="the simulated rig")
+    p.add_argument("--path-seed", type=int, default=1, help="the manoeuvre's waypoints")
+    p.set_defaults(func=cmd_calibrate_gravity)
 
     p = sub.add_parser("train-tfe", help="train the tip-force extractor network (torch) and export it for the follower",
                        description="Trains the thesis' TFE (7 inputs: sensor force + quaternion; 11 x 64 ReLU; 3 outputs) on the "

@@ -358,3 +358,18 @@ def test_gravity_compensation_retare_estimates_offset_drift() -> None:
     np.testing.assert_allclose(comp.extract(raw, state.quat_wxyz, state.tip_vel_m_s), 0.0, atol=5 * NOISE_N)
     with pytest.raises(RuntimeError):
         GravityCompensation(comp.model).finish_tare()
+
+
+def test_calibrate_gravity_command_writes_a_loadable_model(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    from follower.gravity import GravityModel
+
+    out = tmp_path / "gravity.json"
+    proc = subprocess.run([sys.executable, "-m", "nima_app.cli", "calibrate", "gravity", "--out", str(out), "--duration-s", "6"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "residual on" in proc.stdout
+    model = GravityModel.load(out)
+    assert model.columns == 7
