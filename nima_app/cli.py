@@ -309,7 +309,7 @@ def cmd_train_tfe(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     from nima_app.train_tfe import run_train_tfe
 
-    return run_train_tfe(args.out, args.json, args.data, args.quick, args.seed)
+    return run_train_tfe(args.out, args.json, args.data, args.quick, args.seed, args.with_velocity)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -446,6 +446,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the report to this file")
     p.add_argument("--data", help="a recording CSV (fx_robot_n,...,qw,qx,qy,qz,fx_tip_n,...) instead of the simulated experiment")
     p.add_argument("--quick", action="store_true", help="8 000 samples and at most 60 epochs (a few minutes at most)")
+    p.add_argument("--with-velocity", action="store_true",
+                   help="add the tool-tip velocity to the thesis' 7 inputs: trocar friction depends on it")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_train_tfe)
 

@@ -25,7 +25,7 @@ def error_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
 
 
 def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None = None, quick: bool = False,
-                  seed: int = 0) -> int:
+                  seed: int = 0, with_velocity: bool = False) -> int:
     from tqdm import tqdm
 
     from follower.tfe.baseline import PhysicsBaseline
@@ -38,13 +38,20 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     except ValueError as exc:
         print(f"nima train-tfe: error: {exc}", file=sys.stderr)
         return 2
+    if with_velocity and not np.all(np.isfinite(dataset.tip_vel_m_s)):
+        print("nima train-tfe: error: --with-velocity needs the vx_m_s,vy_m_s,vz_m_s columns", file=sys.stderr)
+        return 2
+
+    def inputs(d):
+        return np.hstack([d.x, d.tip_vel_m_s]) if with_velocity else d.x
+
     config = TFEConfig(seed=seed, max_epochs=60 if quick else 1000, patience=15 if quick else 30)
     with tqdm(total=config.max_epochs, desc="train-tfe", unit="epoch", disable=None, leave=False) as bar:
         def progress(epoch: int, train_loss: float, val_loss: float) -> None:
             bar.update(1)
             bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
 
-        result = train(dataset.x, dataset.y, config, progress=progress)
+        result = train(inputs(dataset), dataset.y, config, progress=progress)
     out = Path(out_model)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_model(out, result.params)
@@ -52,10 +59,11 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     test = result.split.test
     report = {
         "samples": len(dataset),
+        "inputs": "force, quaternion, tip velocity" if with_velocity else "force, quaternion",
         "epochs": int(result.epochs_run),
         "best_epoch": int(result.best_epoch),
         "wall_time_s": float(result.wall_time_s),
-        "test": error_metrics(model.predict(dataset.x[test]), dataset.y[test]),
+        "test": error_metrics(model.predict(inputs(dataset)[test]), dataset.y[test]),
     }
     baseline = None
     if np.all(np.isfinite(dataset.tip_vel_m_s)):
@@ -67,12 +75,12 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
         # The random split's test samples sit between training samples of the same trajectory;
         # a second contact experiment on the same rig along another path shows generalisation.
         other = simulate(samples=2_000 if quick else 5_000, seed=seed, contact=True, path_seed=seed + 98)
-        report["new_path"] = error_metrics(model.predict(other.x), other.y)
+        report["new_path"] = error_metrics(model.predict(inputs(other)), other.y)
         if baseline is not None:
             report["baseline"]["new_path"] = error_metrics(baseline.predict(other.x, other.tip_vel_m_s), other.y)
         # The no-contact experiment on the same simulated rig, another path.
         free = simulate(samples=2_000 if quick else 5_000, seed=seed, contact=False, path_seed=seed + 99)
-        report["no_contact"] = {"mae_n": error_metrics(model.predict(free.x), free.y)["mae_n"]}
+        report["no_contact"] = {"mae_n": error_metrics(model.predict(inputs(free)), free.y)["mae_n"]}
         if baseline is not None:
             report["baseline"]["no_contact"] = {"mae_n": error_metrics(baseline.predict(free.x, free.tip_vel_m_s), free.y)["mae_n"]}
     plot = out.with_suffix(".loss.png")

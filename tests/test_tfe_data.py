@@ -106,3 +106,18 @@ def test_follower_service_extractor_choice(tmp_path) -> None:
         make_extractor(FollowerServiceConfig(extractor="gravity"))
     with pytest.raises(ValueError, match="must be nominal"):
         make_extractor(FollowerServiceConfig(extractor="magic"))
+
+
+def test_a_network_may_take_the_tip_velocity_as_well(tmp_path) -> None:
+    pytest.importorskip("torch")
+    from follower.tfe.extractor import TFEExtractor
+    from follower.tfe.inference import save_model
+    from follower.tfe.network import TFEConfig, train
+
+    d = simulate(samples=1500, seed=0)
+    result = train(np.hstack([d.x, d.tip_vel_m_s]), d.y, TFEConfig(hidden_layers=2, max_epochs=3, patience=3))
+    save_model(tmp_path / "v.npz", result.params)
+    ex = TFEExtractor.load(tmp_path / "v.npz")
+    assert ex.model.n_inputs == 10
+    out = ex.extract(d.x[0, :3], d.x[0, 3:], d.tip_vel_m_s[0])
+    assert out.shape == (3,) and np.all(np.isfinite(out))

@@ -42,7 +42,7 @@ class TFEDataset:
 
 
 def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: WorldConfig | None = None,
-             every: int = 4, segment_s: float = 0.6, path_seed: int | None = None) -> TFEDataset:
+             every: int = 16, segment_s: float = 0.4, path_seed: int | None = None) -> TFEDataset:
     """The thesis' experiment (2) on the simulated world: ``samples`` at 2 kHz / ``every``.
 
     ``seed`` picks the world (its true tissue, trocar, tool and sensor parameters: the rig);

@@ -17,7 +17,7 @@ class TFEExtractor:
     def __init__(self, model: NumpyTFE) -> None:
         self.model = model
         self._last_quat: np.ndarray | None = None
-        self._x = np.zeros(7)
+        self._x = np.zeros(model.n_inputs)
 
     @classmethod
     def load(cls, path) -> "TFEExtractor":
@@ -35,5 +35,7 @@ class TFEExtractor:
             q = -q
         self._last_quat = q
         self._x[:3] = raw_n
-        self._x[3:] = q
+        self._x[3:7] = q
+        if len(self._x) == 10:  # a network trained with the tip velocity
+            self._x[7:] = tip_vel_m_s
         return np.asarray(self.model.predict(self._x), dtype=float).copy()

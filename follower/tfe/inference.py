@@ -32,6 +32,9 @@ import numpy as np
 FORMAT_NAME = "nima-tfe"
 FORMAT_VERSION = 1
 N_INPUTS = 7
+"""The thesis' inputs: sensor force (3) and quaternion (4)."""
+INPUT_WIDTHS = (7, 10)
+"""7, or 10 with the tool-tip velocity (3) appended: trocar friction depends on it."""
 """F_robot (3, N, sensor frame) and the end-effector quaternion (w, x, y, z)."""
 N_OUTPUTS = 3
 """F_tip (3, N)."""
@@ -72,7 +75,10 @@ class TFEParams:
             raise ValueError(f"TFE model: {len(self.weights)} weight matrices but {len(self.biases)} bias vectors")
         ws = tuple(_array(f"W{i}", w, 2) for i, w in enumerate(self.weights))
         bs = tuple(_array(f"b{i}", b, 1) for i, b in enumerate(self.biases))
-        width = N_INPUTS
+        n_inputs = int(np.asarray(self.x_mean).reshape(-1).shape[0])
+        if n_inputs not in INPUT_WIDTHS:
+            raise ValueError(f"TFE model: {n_inputs} inputs, expected one of {INPUT_WIDTHS}")
+        width = n_inputs
         for i, (w, b) in enumerate(zip(ws, bs)):
             if w.shape[1] != width:
                 raise ValueError(f"TFE model: W{i} has shape {w.shape}, expected ({w.shape[0]}, {width}) "
@@ -84,7 +90,7 @@ class TFEParams:
             raise ValueError(f"TFE model: the last layer gives {width} outputs, expected {N_OUTPUTS}")
         object.__setattr__(self, "weights", ws)
         object.__setattr__(self, "biases", bs)
-        for name, n in (("x_mean", N_INPUTS), ("x_std", N_INPUTS), ("y_mean", N_OUTPUTS), ("y_std", N_OUTPUTS)):
+        for name, n in (("x_mean", n_inputs), ("x_std", n_inputs), ("y_mean", N_OUTPUTS), ("y_std", N_OUTPUTS)):
             arr = _array(name, getattr(self, name), 1)
             if arr.shape != (n,):
                 raise ValueError(f"TFE model: {name} has shape {arr.shape}, expected ({n},)")
@@ -196,12 +202,13 @@ class NumpyTFE:
         # Augmented matrices [W | b] and buffers [h, 1] for the single-sample path.
         self._wb = [np.ascontiguousarray(np.hstack([w, b[:, None]])) for w, b in zip(ws, bs)]
         self._bufs = []
-        for width in [N_INPUTS] + [w.shape[0] for w in ws[:-1]]:
+        self.n_inputs = len(params.x_mean)
+        for width in [self.n_inputs] + [w.shape[0] for w in ws[:-1]]:
             buf = np.zeros(width + 1)
             buf[-1] = 1.0
             self._bufs.append(buf)
         self._out = np.zeros(N_OUTPUTS)
-        self._in_view = self._bufs[0][:N_INPUTS]
+        self._in_view = self._bufs[0][: self.n_inputs]
         # (matrix, input buffer, output view, relu?) per layer
         self._steps = []
         for i, wb in enumerate(self._wb):
@@ -215,7 +222,7 @@ class NumpyTFE:
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
-        if x.shape == (N_INPUTS,):
+        if x.shape == (self.n_inputs,):
             self._in_view[:] = x
             dot, maximum = np.dot, np.maximum
             for wb, src, dest, relu in self._steps:
@@ -223,7 +230,7 @@ class NumpyTFE:
                 if relu:
                     maximum(dest, 0.0, out=dest)
             return self._out.copy()
-        if x.ndim == 2 and x.shape[1] == N_INPUTS:
+        if x.ndim == 2 and x.shape[1] == self.n_inputs:
             h = x
             last = len(self._w) - 1
             for i, (w, b) in enumerate(zip(self._w, self._b)):
@@ -232,4 +239,4 @@ class NumpyTFE:
                 if i < last:
                     np.maximum(h, 0.0, out=h)
             return h
-        raise ValueError(f"TFE input must have shape ({N_INPUTS},) or (n, {N_INPUTS}), got {x.shape}")
+        raise ValueError(f"TFE input must have shape ({self.n_inputs},) or (n, {self.n_inputs}), got {x.shape}")

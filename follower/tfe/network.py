@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from follower.tfe.inference import N_INPUTS, N_OUTPUTS, TFEParams
+from follower.tfe.inference import INPUT_WIDTHS, N_INPUTS, N_OUTPUTS, TFEParams
 
 STD_FLOOR = 1e-8
 
@@ -92,10 +92,10 @@ class TrainResult:
     wall_time_s: float
 
 
-def build_mlp(config: TFEConfig) -> nn.Sequential:
-    """7 → hidden_layers × hidden_units ReLU → 3 (float32, He-initialised, biases zero)."""
+def build_mlp(config: TFEConfig, n_inputs: int = N_INPUTS) -> nn.Sequential:
+    """7 (or 10) → hidden_layers × hidden_units ReLU → 3 (float32, He-initialised, biases zero)."""
     layers: list[nn.Module] = []
-    width = N_INPUTS
+    width = n_inputs
     for _ in range(config.hidden_layers):
         linear = nn.Linear(width, config.hidden_units)
         nn.init.kaiming_normal_(linear.weight, nonlinearity="relu")
@@ -150,8 +150,8 @@ def split_indices(n: int, fractions: tuple[float, float, float], seed: int) -> S
 def _check_data(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] != N_INPUTS:
-        raise ValueError(f"x must have shape (n, {N_INPUTS}) [F_robot, q], got {x.shape}")
+    if x.ndim != 2 or x.shape[1] not in INPUT_WIDTHS:
+        raise ValueError(f"x must have shape (n, 7) [F_robot, q] or (n, 10) [F_robot, q, v_tip], got {x.shape}")
     if y.shape != (len(x), N_OUTPUTS):
         raise ValueError(f"y must have shape ({len(x)}, {N_OUTPUTS}) [F_tip], got {y.shape}")
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
@@ -197,7 +197,7 @@ def train(x: np.ndarray, y: np.ndarray, config: TFEConfig = TFEConfig(),
     with _TorchState(threads=1):
         torch.manual_seed(config.seed)
         gen = torch.Generator().manual_seed(config.seed)
-        mlp = build_mlp(config)
+        mlp = build_mlp(config, x.shape[1])
         optimiser = torch.optim.Adam(mlp.parameters(), lr=config.learning_rate)
         loss_fn = nn.MSELoss()
 
