@@ -335,10 +335,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from nima_app.evaluate import METHODS, format_table, run_eval, write_json, write_plots
 
     total = len(args.delays) * len(METHODS)
-    with tqdm(total=total, desc="eval", unit="run", disable=None, leave=False) as bar:
-        report, series = run_eval(args.scenario, args.seed, args.delays, jobs=args.jobs, keep_series=bool(args.plots),
-                                  progress=lambda done, _total: bar.update(done - bar.n), noise_n=args.noise_n,
-                                  jitter_s=args.jitter_s, loss=args.loss)
+    try:
+        with tqdm(total=total, desc="eval", unit="run", disable=None, leave=False) as bar:
+            report, series = run_eval(args.scenario, args.seed, args.delays, jobs=args.jobs, keep_series=bool(args.plots),
+                                      progress=lambda done, _total: bar.update(done - bar.n), noise_n=args.noise_n,
+                                      jitter_s=args.jitter_s, loss=args.loss, extractor=args.extractor, tfe_model=args.tfe_model)
+    except ValueError as exc:
+        print(f"nima eval: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     print(format_table(report))
     try:
         if args.json:
@@ -392,6 +396,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jitter-s", type=_non_negative, default=0.0, help="extra delay per message, uniform in [0, J] [s] (default 0)")
     p.add_argument("--loss", type=_fraction, default=0.0, help="share of messages lost on each link (default 0)")
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2)")
+    p.add_argument("--extractor", choices=("nominal", "tfe", "true"), default="nominal",
+                   help="the follower's tip force: nominal compensation (default), the TFE network (--tfe-model), or the "
+                        "world's true tip force (to see what extraction costs)")
+    p.add_argument("--tfe-model", help="a model from nima train-tfe, for --extractor tfe")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("compare", help="offline: NIMA vs IMA, gates, motion definitions, letting go, on a synthetic recording",

@@ -93,10 +93,10 @@ def summarize_run(run: LabRun, scenario, round_trip_s: float) -> dict:
 
 
 def _job(args: tuple) -> tuple[dict, dict]:
-    scenario_name, seed, method, round_trip_s, keep, noise_n, jitter_s, loss = args
+    scenario_name, seed, method, round_trip_s, keep, noise_n, jitter_s, loss, extractor, tfe_model = args
     scenario = SCENARIOS[scenario_name]()
     config = LabConfig(method=method, delay_s=round_trip_s / 2, jitter_s=jitter_s, loss=loss, seed=seed,
-                       world=replace(WorldConfig(), noise_n=noise_n))
+                       world=replace(WorldConfig(), noise_n=noise_n), extractor=extractor, tfe_model=tfe_model)
     run = run_lab(config, scenario)
     series = {}
     if keep:
@@ -110,12 +110,15 @@ def _job(args: tuple) -> tuple[dict, dict]:
 def run_eval(scenario: str = "peg-transfer", seed: int = 0, delays_s: tuple[float, ...] = (0.0, 0.05, 0.3, 1.0),
              methods: tuple[str, ...] = METHODS, jobs: int = 2, keep_series: bool = False,
              progress: Callable[[int, int], None] | None = None, noise_n: float | None = None,
-             jitter_s: float = 0.0, loss: float = 0.0) -> tuple[dict, dict]:
+             jitter_s: float = 0.0, loss: float = 0.0, extractor: str = "nominal",
+             tfe_model: str | None = None) -> tuple[dict, dict]:
     """Every method at every delay; returns (report, series keyed by (method, delay))."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
     noise_n = WorldConfig().noise_n if noise_n is None else float(noise_n)
-    work = [(scenario, seed, m, d, keep_series, noise_n, jitter_s, loss) for d in delays_s for m in methods]
+    if extractor == "tfe" and not tfe_model:
+        raise ValueError("extractor 'tfe' needs a model: --tfe-model MODEL.npz (from nima train-tfe)")
+    work = [(scenario, seed, m, d, keep_series, noise_n, jitter_s, loss, extractor, tfe_model) for d in delays_s for m in methods]
     results: list[dict] = [None] * len(work)  # type: ignore[list-item]
     series: dict = {}
     if jobs > 1:
@@ -139,6 +142,7 @@ def run_eval(scenario: str = "peg-transfer", seed: int = 0, delays_s: tuple[floa
         "noise_floor_mae_n": noise_n * math.sqrt(8.0 / math.pi),
         "delays": "round trip; each direction gets half",
         "link": {"jitter_s": jitter_s, "loss": loss},
+        "extractor": extractor,
         "results": results,
     }
     return report, series
