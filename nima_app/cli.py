@@ -277,7 +277,30 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    if args.what == "gravity":
+        return cmd_calibrate_gravity(args)
+    from follower.frames import frame_experiment
+
+    result = frame_experiment(seed=args.seed)
+    print(f"frame calibration (thesis experiment 1, no trocar) from {result.pairs} force pairs, closed form (Kabsch):")
+    print("  rotation tip-side sensor -> robot base:")
+    for row in result.rotation:
+        print("    " + "  ".join(f"{x:+.5f}" for x in row))
+    r = result.residual_n
+    print(f"  residual RMS x/y/z {r[0]:.4f}/{r[1]:.4f}/{r[2]:.4f} N; angle to the simulator's true rotation {result.angle_error_deg:.3f} deg")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps({"rotation": result.rotation.tolist(), "residual_n": r.tolist(),
+                                              "pairs": result.pairs}, indent=2))
+        print(f"wrote {args.out}")
+    return 0
+
+
 def cmd_calibrate_gravity(args: argparse.Namespace) -> int:
+    if not args.out:
+        print("nima calibrate: error: gravity needs --out FILE", file=sys.stderr)
+        return EXIT_BAD_INPUT
     from follower.gravity import GravityModel, calibration_manoeuvre
     from follower.world import SurgicalWorld
 
@@ -433,18 +456,20 @@ def build_parser() -> argparse.ArgumentParser:
         add_zenoh_arguments(p)
         p.set_defaults(func=cmd_follower if role == "follower" else cmd_leader)
 
-    p = sub.add_parser("calibrate", help="calibrate the follower's sensor: the gravity and offset model",
+    p = sub.add_parser("calibrate", help="calibrate the follower's sensor: gravity/offset model, or the frames of two sensors",
                        description="Runs the calibration manoeuvre (contact-free poses covering the workspace's orientations, "
                                    "readings at rest) on the simulated arm, fits the gravity/offset model of thesis eq. 26-31 by "
                                    "least squares, reports its residual on held-out poses and writes it for the follower "
                                    "(extractor = \"gravity\").")
-    p.add_argument("what", choices=("gravity",))
-    p.add_argument("--out", required=True, help="model file to write (JSON)")
+    p.add_argument("what", choices=("gravity", "frames"),
+                   help="gravity: the orientation-dependent gravity/offset model; frames: the rotation between the robot's "
+                        "sensor and a tip-side sensor (thesis experiment 1)")
+    p.add_argument("--out", help="file to write (JSON): the model, or the rotation")
     p.add_argument("--columns", type=int, choices=(5, 7), default=7, help="5: sin/cos of roll and pitch and 1; 7: plus their products (default)")
     p.add_argument("--duration-s", type=_positive, default=20.0, help="length of the manoeuvre (default 20)")
     p.add_argument("--seed", type=int, default=0, help="the simulated rig")
     p.add_argument("--path-seed", type=int, default=1, help="the manoeuvre's waypoints")
-    p.set_defaults(func=cmd_calibrate_gravity)
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("train-tfe", help="train the tip-force extractor network (torch) and export it for the follower",
                        description="Trains the thesis' TFE (7 inputs: sensor force + quaternion; 11 x 64 ReLU; 3 outputs) on the "

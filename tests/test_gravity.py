@@ -373,3 +373,26 @@ def test_calibrate_gravity_command_writes_a_loadable_model(tmp_path) -> None:
     assert "residual on" in proc.stdout
     model = GravityModel.load(out)
     assert model.columns == 7
+
+
+def test_frame_calibration_recovers_the_tip_sensors_rotation() -> None:
+    from follower.frames import frame_experiment
+
+    result = frame_experiment(seed=3)
+    print(f"frame calibration: residual {result.residual_n} N, angle error {result.angle_error_deg:.3f} deg")
+    assert result.angle_error_deg < 0.5
+    assert np.all(result.residual_n < 3 * 0.03 * np.sqrt(2))  # the two sensors' noise combined
+    assert abs(np.linalg.det(result.rotation) - 1.0) < 1e-9
+
+
+def test_calibrate_frames_command(tmp_path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "frames.json"
+    proc = subprocess.run([sys.executable, "-m", "nima_app.cli", "calibrate", "frames", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "angle to the simulator's true rotation" in proc.stdout
+    assert np.array(json.loads(out.read_text())["rotation"]).shape == (3, 3)
