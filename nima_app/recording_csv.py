@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from shared.files import write_all_atomically, write_atomically  # noqa: F401  (part of this module's API)
 
 REQUIRED = ("t_s", "x_m", "y_m", "z_m", "fx_n", "fy_n", "fz_n")
 OUTPUT_COLUMNS = ("t_s", "fx_n", "fy_n", "fz_n", "order_x", "order_y", "order_z")
@@ -92,41 +92,6 @@ def read_recording(path: str | Path) -> CsvRecording:
         held=data[:, 7].astype(bool) if "held" in col else None,
         phase=np.array(phases) if "phase" in col else None,
     )
-
-
-def write_atomically(path: str | Path, write) -> None:
-    """Write through a temporary file beside ``path`` and rename: no partial file is ever left."""
-    write_all_atomically([(path, write)])
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def write_all_atomically(jobs) -> None:
-    """Write each ``(path, write)`` through a temporary file beside its path, and rename them only
-    once every one has been written: a failure leaves no file created or changed (and no temporary)."""
-    temps: list[tuple[str, Path]] = []
-    try:
-        for path, write in jobs:
-            path = Path(path)
-            directory = path.parent if str(path.parent) else Path(".")
-            try:
-                fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-            except OSError as exc:  # name the file asked for, not the temporary
-                raise OSError(exc.errno, exc.strerror, str(path)) from None
-            temps.append((tmp, path))
-            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a plain open would honour umask
-            with os.fdopen(fd, "w", newline="", encoding="utf-8") as handle:
-                write(handle)
-        for tmp, path in temps:
-            os.replace(tmp, path)
-    except BaseException:
-        for tmp, _ in temps:
-            Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def rendered_writer(t_s: np.ndarray, force_n: np.ndarray, orders: np.ndarray):

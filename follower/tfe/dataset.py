@@ -80,7 +80,7 @@ def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: 
 
 
 def save_csv(path: str | Path, data: TFEDataset) -> None:
-    from nima_app.recording_csv import write_atomically
+    from shared.files import write_atomically
 
     def write(handle) -> None:
         w = csv.writer(handle)

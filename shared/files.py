@@ -1,0 +1,42 @@
+"""Writing files so that a failure never leaves a partial or half-replaced one behind."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def write_all_atomically(jobs) -> None:
+    """Write each ``(path, write)`` through a temporary file beside its path, and rename them only
+    once every one has been written: a failure leaves no file created or changed (and no temporary)."""
+    temps: list[tuple[str, Path]] = []
+    try:
+        for path, write in jobs:
+            path = Path(path)
+            directory = path.parent if str(path.parent) else Path(".")
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+            except OSError as exc:  # name the file asked for, not the temporary
+                raise OSError(exc.errno, exc.strerror, str(path)) from None
+            temps.append((tmp, path))
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a plain open would honour umask
+            with os.fdopen(fd, "w", newline="", encoding="utf-8") as handle:
+                write(handle)
+        for tmp, path in temps:
+            os.replace(tmp, path)
+    except BaseException:
+        for tmp, _ in temps:
+            Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_atomically(path: str | Path, write) -> None:
+    """Write through a temporary file beside ``path`` and rename: no partial file is ever left."""
+    write_all_atomically([(path, write)])
