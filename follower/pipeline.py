@@ -8,7 +8,7 @@ service does. Messages go out as (kind, encoded bytes) pairs for the caller to p
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Callable
 
@@ -74,7 +74,7 @@ def follower_config_for(method: str, identify: IdentifyConfig | None = None, **k
         raise ValueError(f"method must be nima, ima or dfr, got {method!r}")
     identify = identify or IdentifyConfig()
     if method == "ima":
-        identify = IdentifyConfig(**{**identify.__dict__, "orders": (1,)})
+        identify = replace(identify, orders=(1,))
     feedback = FeedbackMethod.DFR if method == "dfr" else FeedbackMethod.NIMA
     return FollowerConfig(method=feedback, identify=identify, **kwargs)
 

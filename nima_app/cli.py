@@ -255,10 +255,9 @@ def cmd_leader(args: argparse.Namespace) -> int:
 
 def _write_stats(args: argparse.Namespace, stats: dict) -> None:
     if args.stats:
-        from nima_app.recording_csv import write_atomically
+        from shared.files import write_json
 
-        Path(args.stats).parent.mkdir(parents=True, exist_ok=True)
-        write_atomically(args.stats, lambda h: json.dump(stats, h, indent=2))
+        write_json(args.stats, stats)
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:

@@ -7,7 +7,6 @@ deployment); prints a table of errors per phase and writes CSVs, a JSON summary 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +36,8 @@ def method_args(options: list[str]) -> argparse.Namespace:
 def run_compare(out_dir: Path, seed: int = 0, delay_s: float = 0.0,
              durations_s: tuple[float, float, float, float] = (2.0, 6.0, 2.0, 2.0)) -> int:
     from nima_app.cli import _run_with_progress, offline_config, summarize
-    from nima_app.recording_csv import CsvRecording, write_atomically, write_recording, write_rendered
+    from nima_app.recording_csv import CsvRecording, write_recording, write_rendered
+    from shared.files import write_json
 
     out_dir.mkdir(parents=True, exist_ok=True)
     sim = synthesize(seed=seed, durations_s=durations_s)
@@ -57,7 +57,7 @@ def run_compare(out_dir: Path, seed: int = 0, delay_s: float = 0.0,
     noise_floor = float(np.mean(np.linalg.norm(sim.force_n - sim.true_force_n, axis=1)))
     releases = release_study(sim)
     report = {"seed": seed, "delay_s": delay_s, "noise_floor_mae_n": noise_floor, "variants": summaries, "release": releases}
-    write_atomically(out_dir / "summary.json", lambda h: json.dump(report, h, indent=2))
+    write_json(out_dir / "summary.json", report)
     _print_table(summaries, noise_floor)
     _print_release(releases)
     plot = out_dir / "forces.png"

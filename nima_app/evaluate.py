@@ -12,7 +12,6 @@ neither.
 
 from __future__ import annotations
 
-import json
 import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
@@ -164,10 +163,9 @@ def format_table(report: dict) -> str:
 
 def write_json(path: str | Path, report: dict) -> None:
     """Write the report, creating its folder (the quick start writes into out/eval/)."""
-    from nima_app.recording_csv import write_atomically
+    from shared.files import write_json as write
 
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    write_atomically(path, lambda h: json.dump(report, h, indent=2))
+    write(path, report)
 
 
 def write_plots(directory: str | Path, report: dict, series: dict, scenario_name: str) -> list[Path]:

@@ -125,8 +125,7 @@ def run_services_demo(duration_s: float = 10.0, method: str = "nima", seed: int 
         print(f"  impedance publish -> apply: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms "
               f"(bare zenoh ping-pong, one way, same run: p50 {floor['p50']:.3f} ms, p99 {floor['p99']:.3f} ms)")
     if json_path:
-        from nima_app.recording_csv import write_atomically
+        from shared.files import write_json
 
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        write_atomically(json_path, lambda h: json.dump(summary, h, indent=2))
+        write_json(json_path, summary)
     return 0

@@ -11,7 +11,6 @@ training split.
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -86,10 +85,9 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     plot = out.with_suffix(".loss.png")
     plot_loss_curve(result.history, plot)
     if json_path:
-        from nima_app.recording_csv import write_atomically
+        from shared.files import write_json
 
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        write_atomically(json_path, lambda h: json.dump(report, h, indent=2))
+        write_json(json_path, report)
     fmt = lambda v: "/".join(f"{x:.3f}" for x in v)  # noqa: E731
     print(f"TFE: {report['samples']} samples, {report['epochs']} epochs (best {report['best_epoch']}), {report['wall_time_s']:.0f} s")
     print(f"  test MAE x/y/z {fmt(report['test']['mae_n'])} N, MaxAE {fmt(report['test']['maxae_n'])} N, RMSE {fmt(report['test']['rmse_n'])} N")

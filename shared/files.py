@@ -40,3 +40,11 @@ def write_all_atomically(jobs) -> None:
 def write_atomically(path: str | Path, write) -> None:
     """Write through a temporary file beside ``path`` and rename: no partial file is ever left."""
     write_all_atomically([(path, write)])
+
+
+def write_json(path: str | Path, obj) -> None:
+    """Write ``obj`` as indented JSON, atomically, creating the file's folder if needed."""
+    import json
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write_atomically(path, lambda h: json.dump(obj, h, indent=2))
