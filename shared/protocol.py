@@ -323,7 +323,9 @@ class MemoryLaw:
     ``in_contact`` false: the contact ended and only the surface normal's law is kept, so the
     leader feels the next touch of that surface at once. With ``normal_axis`` n ≥ 0 the other
     axes' force is multiplied by clamp(normal_sign · f_n / contact_n, 0, 1), f_n the normal
-    axis' force from its ``MemoryAxis``: a lateral drag exists only in contact.
+    axis' force from its ``MemoryAxis``: a lateral drag exists only in contact; and by a place
+    gate, 1 while every other axis' u lies within its knots and falling linearly to 0 over
+    ``place_m`` beyond them: a drag learned at one place is not extrapolated to another.
     """
 
     anchor_m: tuple[float, float, float]
@@ -331,6 +333,7 @@ class MemoryLaw:
     normal_axis: int
     normal_sign: float
     contact_n: float
+    place_m: float
     axes: tuple[MemoryAxis, MemoryAxis, MemoryAxis]
 
     def __post_init__(self) -> None:
@@ -342,6 +345,7 @@ class MemoryLaw:
             raise ProtocolError(f"normal_sign: {sign} is not -1 or 1")
         _set(self, "normal_sign", sign)
         _set(self, "contact_n", _real("contact_n", self.contact_n, 0.0, MAX_FORCE_N, lo_open=True))
+        _set(self, "place_m", _real("place_m", self.place_m, 0.0, MAX_KNOT_SPACING_M, lo_open=True))
         axes = _array("axes", self.axes, 3)
         for i, axis in enumerate(axes):
             if not isinstance(axis, MemoryAxis):
@@ -687,7 +691,7 @@ def impedance_msg(model: nima.ImpedanceModel, seq: int, stamp_ns: int, window_en
         ),
         memory=None if model.memory is None else MemoryLaw(
             anchor_m=model.memory.anchor_m, in_contact=model.memory.in_contact, normal_axis=model.memory.normal_axis,
-            normal_sign=model.memory.normal_sign, contact_n=model.memory.contact_n,
+            normal_sign=model.memory.normal_sign, contact_n=model.memory.contact_n, place_m=model.memory.place_m,
             axes=tuple(MemoryAxis(first_knot_m=a.first_knot_m, knot_spacing_m=a.spacing_m, force_n=a.force_n,
                                   damping_n_s_m=a.damping_n_s_m, force_lo_n=a.force_lo_n, force_hi_n=a.force_hi_n,
                                   coupling_n_m2=a.coupling_n_m2, cross_n_m=a.cross_n_m, max_stiffness_n_m=a.max_stiffness_n_m)
@@ -714,5 +718,5 @@ def impedance_model(msg: ImpedanceMsg) -> nima.ImpedanceModel:
                                               a.force_hi_n, a.coupling_n_m2, a.cross_n_m, a.max_stiffness_n_m)
                        for a in msg.memory.axes),  # type: ignore[arg-type]
             anchor_m=msg.memory.anchor_m, in_contact=msg.memory.in_contact, normal_axis=msg.memory.normal_axis,
-            normal_sign=msg.memory.normal_sign, contact_n=msg.memory.contact_n),
+            normal_sign=msg.memory.normal_sign, contact_n=msg.memory.contact_n, place_m=msg.memory.place_m),
     )

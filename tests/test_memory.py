@@ -177,3 +177,31 @@ def test_the_batch_law_is_the_one_the_leader_renders() -> None:
         _, law = evaluate_layers(model, basis)
         batch = law_force_batch(model.memory, (basis[0] + reference)[None], basis[1][None])[0]
         assert np.allclose(law, batch, atol=1e-12)
+
+
+def test_a_lateral_drag_is_not_carried_to_another_place() -> None:
+    """Mid-contact, the hand already over the next pad (the leader is a round trip ahead of the
+    follower's news): the surface still pushes there, the drag learned here does not."""
+    from dataclasses import replace
+
+    t = np.arange(3000) / 2000.0
+    z = -0.005 * np.minimum(t / 0.5, 1.0)
+    x = 0.002 * np.sin(2 * np.pi * 1.3 * t)
+    pos = np.column_stack([x, np.zeros_like(t), z])
+    kin = np.stack([pos, np.gradient(pos, t, axis=0), np.zeros_like(pos)], axis=1)
+    force = np.column_stack([-300.0 * x * (z < 0), np.zeros_like(t), 400.0 * -z])
+    ident = MemoryIdentifier()
+    ident.add_batch(t, kin, force)
+    law = ident.law()
+    assert law.in_contact and law.normal_axis == 2
+    y0 = law.anchor_m[1]
+    here, away = law_force_batch(law, np.array([[0.0015, y0, -0.004], [0.03, y0, -0.004]]), np.zeros((2, 3)))
+    assert here[0] == pytest.approx(-300.0 * 0.0015, abs=0.15), "where it was learned the drag is rendered"
+    assert away[2] == pytest.approx(here[2], rel=0.05), "the surface map goes on"
+    assert away[0] == 0.0 and away[1] == 0.0, "30 mm away the drag is another place's"
+    axis_x = law.axes[0]
+    end = law.anchor_m[0] + axis_x.first_knot_m + (len(axis_x.force_n) - 1) * axis_x.spacing_m
+    p_half = np.array([[end + law.place_m / 2, y0, -0.004]])
+    gated = law_force_batch(law, p_half, np.zeros((1, 3)))[0, 0]
+    ungated = law_force_batch(replace(law, place_m=1.0), p_half, np.zeros((1, 3)))[0, 0]
+    assert abs(ungated) > 0.1 and gated / ungated == pytest.approx(0.5 / (1 - 0.5 * law.place_m / 1.0), rel=1e-6), "it fades over place_m"

@@ -94,13 +94,13 @@ class MemoryConfig:
     contact_off_n: float = 0.15
 
     def __post_init__(self) -> None:
-        for name in ("knot_spacing_m", "span_m", "forgetting_s", "max_stiffness_n_m"):
+        for name in ("knot_spacing_m", "span_m", "forgetting_s", "max_stiffness_n_m", "same_place_m"):
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be > 0, got {value}")
         if not (0 <= self.new_place_weight <= 1):
             raise ValueError(f"new_place_weight must be in [0, 1], got {self.new_place_weight}")
-        for name in ("smoothing", "slope_ridge", "max_damping_n_s_m", "same_place_m", "one_sided_min_n"):
+        for name in ("smoothing", "slope_ridge", "max_damping_n_s_m", "one_sided_min_n"):
             value = getattr(self, name)
             if not (value >= 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be >= 0, got {value}")
@@ -162,6 +162,9 @@ class MemoryLaw:
     """The sign of the normal axis' force (+1: it pushes toward +u)."""
     contact_n: float = 0.3
     """Normal force at which the lateral gate is fully open."""
+    place_m: float = 0.005
+    """How far beyond the lateral knots the lateral drag fades out (``place_gate``): farther
+    away it is another place, whose drag this contact says nothing about."""
 
     @staticmethod
     def zero() -> "MemoryLaw":
@@ -202,6 +205,21 @@ def lateral_gate(law: MemoryLaw, normal_force_n: float) -> float:
     return min(max(law.normal_sign * normal_force_n / law.contact_n, 0.0), 1.0)
 
 
+def place_gate(law: MemoryLaw, u_m) -> float:
+    """How much of the lateral axes' force to render where the hand is: 1 inside the knots of
+    every lateral axis, fading linearly to 0 over ``place_m`` beyond them. The lateral drag was
+    learned at one place; at another (the next pad, say) it must not be extrapolated."""
+    gate = 1.0
+    for j, axis in enumerate(law.axes):
+        if j == law.normal_axis:
+            continue
+        lo = axis.first_knot_m
+        hi = lo + (len(axis.force_n) - 1) * axis.spacing_m
+        outside = max(lo - u_m[j], u_m[j] - hi, 0.0)
+        gate *= max(1.0 - outside / law.place_m, 0.0)
+    return gate
+
+
 def law_force_batch(law: MemoryLaw, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
     """g for many samples at once: p, ṗ (n, 3) → (n, 3), the same law as ``axis_force``."""
     u_m = np.asarray(pos_m, dtype=float) - np.asarray(law.anchor_m, dtype=float)
@@ -222,6 +240,12 @@ def law_force_batch(law: MemoryLaw, pos_m: np.ndarray, vel_m_s: np.ndarray) -> n
     if law.normal_axis >= 0:
         gate = np.clip(law.normal_sign * out[:, law.normal_axis] / law.contact_n, 0.0, 1.0)
         lateral = np.arange(N_AXES) != law.normal_axis
+        for j in np.flatnonzero(lateral):
+            axis = law.axes[j]
+            lo = axis.first_knot_m
+            hi = lo + (len(axis.force_n) - 1) * axis.spacing_m
+            outside = np.maximum(np.maximum(lo - u_m[:, j], u_m[:, j] - hi), 0.0)
+            gate = gate * np.maximum(1.0 - outside / law.place_m, 0.0)
         out[:, lateral] *= gate[:, None]
     return out
 
@@ -405,7 +429,8 @@ class MemoryIdentifier:
             axes.append(self._project(theta, diag, self._f_lo[i], self._f_hi[i]))
         sign = 1.0 if normal is None or self._f_hi[normal] >= -self._f_lo[normal] else -1.0
         return MemoryLaw(tuple(axes), anchor_m=tuple(float(a) for a in self._anchor), in_contact=self._in_contact,  # type: ignore[arg-type]
-                         normal_axis=-1 if normal is None else normal, normal_sign=sign, contact_n=cfg.contact_on_n)
+                         normal_axis=-1 if normal is None else normal, normal_sign=sign, contact_n=cfg.contact_on_n,
+                         place_m=cfg.same_place_m)
 
     def _project(self, theta: np.ndarray, weight: np.ndarray, f_lo: float, f_hi: float) -> MemoryAxis:
         """Slopes into [−k_max, 0] (re-integrated from the best-supported knot), damping into

@@ -13,7 +13,7 @@ from functools import cached_property
 import numpy as np
 
 from shared.motion import MotionDefinition, anchored_basis
-from shared.nima.memory import MemoryLaw, axis_force, coupling_stiffness, cross_force, lateral_gate
+from shared.nima.memory import MemoryLaw, axis_force, coupling_stiffness, cross_force, lateral_gate, place_gate
 from shared.nima.features import DEFAULT_FEATURE_SCALE, N_AXES, N_QUANTITIES
 
 @dataclass(frozen=True)
@@ -123,7 +123,7 @@ def evaluate_layers(model: ImpedanceModel, basis: np.ndarray) -> tuple[list[floa
     law = [axis_force(axis, u[i], rows[i][1], coupling_stiffness(axis, u), cross_force(axis, u))
            for i, axis in enumerate(memory.axes)]
     normal = memory.normal_axis
-    gate = lateral_gate(memory, law[normal]) if normal >= 0 else 1.0
+    gate = lateral_gate(memory, law[normal]) * place_gate(memory, u) if normal >= 0 else 1.0
     return out, [law[i] if i == normal else gate * law[i] for i in range(N_AXES)]
 
 
