@@ -29,7 +29,7 @@ import numpy as np
 
 from follower.world import synthesize
 from shared.motion import increment_basis, kinematics
-from shared.nima import MAX_ORDER, N_QUANTITIES, ForceRenderer, IdentifyConfig, Identifier, ModelKind, Selection, augmented_state, leader_basis
+from shared.nima import MAX_ORDER, N_QUANTITIES, ForceRenderer, IdentifyConfig, Identifier, ModelKind, Selection, augmented_state, leader_basis, perceptibly_different
 from shared.nima.layers import ContactModelIdentifier
 
 
@@ -110,18 +110,25 @@ def bench_layers(updates: int) -> None:
     for k, idf in identifiers.items():
         idf.add_batch(rec.t_s[:start], kin[:start], rec.force_n[:start])
     times: dict[str, list[float]] = {k: [] for k in kinds}
+    change: dict[str, list[float]] = {k: [] for k in kinds}
+    last: dict[str, object] = {k: None for k in kinds}
     for u in range(updates):
         sl = slice(start + 20 * u, start + 20 * (u + 1))
         for k, idf in identifiers.items():  # interleaved: the same load on each
             t0 = time.perf_counter()
             idf.add_batch(rec.t_s[sl], kin[sl], rec.force_n[sl])
             model, _ = idf.identify()
-            times[k].append(time.perf_counter() - t0)
+            t1 = time.perf_counter()
+            perceptibly_different(model, last[k] or model)  # publish="change": is it worth sending?
+            times[k].append(t1 - t0)
+            change[k].append(time.perf_counter() - t1)
+            last[k] = model
     base = statistics.median(times["nima"])
     print(f"one 100 Hz model (20 new samples, then identify), {updates} updates in contact:")
     for k in kinds:
         med = statistics.median(times[k])
-        print(f"  {k:12s} median {1e6 * med:9.1f} us   ratio to nima {med / base:5.1f} x")
+        print(f"  {k:12s} median {1e6 * med:9.1f} us   ratio to nima {med / base:5.1f} x   "
+              f"change rule (publish=change) {1e6 * statistics.median(change[k]):7.1f} us")
 
 
 def bench_render(ticks: int, kind: str = "nima") -> None:

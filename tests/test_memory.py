@@ -205,3 +205,26 @@ def test_a_lateral_drag_is_not_carried_to_another_place() -> None:
     gated = law_force_batch(law, p_half, np.zeros((1, 3)))[0, 0]
     ungated = law_force_batch(replace(law, place_m=1.0), p_half, np.zeros((1, 3)))[0, 0]
     assert abs(ungated) > 0.1 and gated / ungated == pytest.approx(0.5 / (1 - 0.5 * law.place_m / 1.0), rel=1e-6), "it fades over place_m"
+
+
+def test_publishing_on_change_sees_a_change_of_the_law_alone() -> None:
+    """With ``publish="change"`` the follower sends a model the leader would feel: a change of
+    the long-memory law counts, even where the window's polynomial is the same."""
+    from dataclasses import replace
+
+    from shared.nima import perceptibly_different
+
+    model = _identified("nima+memory")
+    law = model.memory
+
+    def scaled(factor: float):
+        axes = tuple(replace(a, force_n=tuple(factor * f for f in a.force_n), force_lo_n=factor * a.force_lo_n,
+                             force_hi_n=factor * a.force_hi_n) for a in law.axes)
+        return replace(model, memory=replace(law, axes=axes))
+
+    assert not perceptibly_different(scaled(1.03), model), "3 %: below the 8 % JND"
+    assert perceptibly_different(scaled(1.25), model), "25 %: felt"
+    assert perceptibly_different(replace(model, memory=replace(law, in_contact=False)), model)
+    assert perceptibly_different(replace(model, memory=replace(law, anchor_m=(law.anchor_m[0] + 1e-3, *law.anchor_m[1:]))), model)
+    assert perceptibly_different(replace(model, memory=None), model)
+    assert not perceptibly_different(replace(model), model)

@@ -1,4 +1,7 @@
 """When a new model is worth sending: the leader would feel the difference (Weber's law).
+
+Each layer is compared where it is rendered: the window's polynomial over the window's
+support box, the long-memory law over its knots (``_law_probes``).
 """
 
 from __future__ import annotations
@@ -6,20 +9,20 @@ from __future__ import annotations
 import numpy as np
 
 from shared.nima.features import N_AXES, N_QUANTITIES
-from shared.nima.model import ImpedanceModel, evaluate
+from shared.nima.memory import MemoryLaw, law_force_batch
+from shared.nima.model import ImpedanceModel, window_force_batch
 
-def _support_probes(model: ImpedanceModel) -> list[np.ndarray]:
-    """27 bases on each axis' support box (low, zero, high of each quantity), shared by the axes."""
-    probes = []
-    for a in range(3):
-        for b in range(3):
-            for c in range(3):
-                basis = np.zeros((N_QUANTITIES, N_AXES))
-                for i, axis in enumerate(model.axes):
-                    pick = (axis.support_lo, np.zeros(3), axis.support_hi)
-                    basis[:, i] = [pick[a][0], pick[b][1], pick[c][2]]
-                probes.append(basis)
-    return probes
+_LAW_POINTS_PER_AXIS = 5
+"""Probe positions per axis across a law's knots (5³ points, each at three velocities)."""
+
+def _support_probes(model: ImpedanceModel) -> np.ndarray:
+    """27 bases on each axis' support box (low, zero, high of each quantity), shared by the
+    axes: (27, 3 quantities, 3 axes)."""
+    lo = np.array([axis.support_lo for axis in model.axes]).T  # (quantity, axis)
+    hi = np.array([axis.support_hi for axis in model.axes]).T
+    picks = np.stack([lo, np.zeros_like(lo), hi])  # (pick, quantity, axis)
+    choice = np.array(np.meshgrid(range(3), range(3), range(3), indexing="ij")).reshape(N_QUANTITIES, -1).T  # (27, quantity)
+    return picks[choice, np.arange(N_QUANTITIES)[None, :], :]
 
 
 def perceptibly_different(new: ImpedanceModel, old: ImpedanceModel | None, jnd_fraction: float = 0.08, floor_n: float = 0.05) -> bool:
@@ -28,12 +31,41 @@ def perceptibly_different(new: ImpedanceModel, old: ImpedanceModel | None, jnd_f
     Both models are evaluated over the new model's support; a change is felt when some force
     differs by more than the just-noticeable difference, ``jnd_fraction`` of the old force
     (Weber fraction of force perception, 7–10 %), or ``floor_n`` near zero force. A new
-    anchor or a new order always counts.
+    anchor or a new order always counts; so does a long-memory law that appears, goes, changes
+    its anchor, its normal axis or its contact state, or whose force differs so over its knots.
     """
     if old is None or old.orders != new.orders or not np.array_equal(old.reference_pos_m, new.reference_pos_m):
         return True
-    for basis in _support_probes(new):
-        f_new, f_old = evaluate(new, basis), evaluate(old, basis)
-        if np.any(np.abs(f_new - f_old) > np.maximum(jnd_fraction * np.abs(f_old), floor_n)):
-            return True
-    return False
+    probes = _support_probes(new)
+    if _felt(window_force_batch(new, probes), window_force_batch(old, probes), jnd_fraction, floor_n):
+        return True
+    return _laws_differ(new, old, jnd_fraction, floor_n)
+
+
+def _felt(f_new: np.ndarray, f_old: np.ndarray, jnd_fraction: float, floor_n: float) -> bool:
+    return bool(np.any(np.abs(f_new - f_old) > np.maximum(jnd_fraction * np.abs(f_old), floor_n)))
+
+
+def _laws_differ(new: ImpedanceModel, old: ImpedanceModel, jnd_fraction: float, floor_n: float) -> bool:
+    a, b = new.memory, old.memory
+    if a is None or b is None:
+        return (a is None) != (b is None)
+    if (a.anchor_m, a.normal_axis, a.normal_sign, a.in_contact) != (b.anchor_m, b.normal_axis, b.normal_sign, b.in_contact):
+        return True
+    pos, vel = _law_probes(a, new)
+    return _felt(law_force_batch(a, pos, vel), law_force_batch(b, pos, vel), jnd_fraction, floor_n)
+
+
+def _law_probes(law: MemoryLaw, model: ImpedanceModel) -> tuple[np.ndarray, np.ndarray]:
+    """Positions on a grid over the law's knots, each at rest and at the window's lowest and
+    highest velocity: where the leader will render this law."""
+    spans = []
+    for j, axis in enumerate(law.axes):
+        lo = law.anchor_m[j] + axis.first_knot_m
+        spans.append(np.linspace(lo, lo + (len(axis.force_n) - 1) * axis.spacing_m, _LAW_POINTS_PER_AXIS))
+    grid = np.stack(np.meshgrid(*spans, indexing="ij"), axis=-1).reshape(-1, N_AXES)
+    v_lo = np.array([ax.support_lo[1] for ax in model.axes])
+    v_hi = np.array([ax.support_hi[1] for ax in model.axes])
+    pos = np.concatenate([grid, grid, grid])
+    vel = np.concatenate([np.zeros_like(grid), np.broadcast_to(v_lo, grid.shape), np.broadcast_to(v_hi, grid.shape)])
+    return pos, vel

@@ -14,7 +14,7 @@ import numpy as np
 
 from shared.motion import MotionDefinition, anchored_basis
 from shared.nima.memory import MemoryLaw, axis_force, coupling_stiffness, cross_force, lateral_gate, place_gate
-from shared.nima.features import DEFAULT_FEATURE_SCALE, N_AXES, N_QUANTITIES
+from shared.nima.features import DEFAULT_FEATURE_SCALE, N_AXES, N_QUANTITIES, augmented_state
 
 @dataclass(frozen=True)
 class AxisModel:
@@ -99,12 +99,26 @@ def evaluate(model: ImpedanceModel, basis: np.ndarray) -> np.ndarray:
     return np.array(window) + np.array(memory)
 
 
-def evaluate_layers(model: ImpedanceModel, basis: np.ndarray) -> tuple[list[float], list[float]]:
-    """The window's and the long-memory law's force, each per axis (zeros without a law)."""
+def evaluate_window(model: ImpedanceModel, basis: np.ndarray) -> list[float]:
+    """The window's force alone, per axis."""
+    return _window_force(model.packed, np.asarray(basis, dtype=float).T.tolist())
+
+
+def window_force_batch(model: ImpedanceModel, bases: np.ndarray) -> np.ndarray:
+    """The window's force for many bases at once: (n, 3 quantities, 3 axes) → (n, 3), the same
+    polynomial as ``evaluate_window``."""
+    bases = np.asarray(bases, dtype=float)
+    scale = np.asarray(model.feature_scale, dtype=float)
+    out = np.empty((len(bases), N_AXES))
+    for i, axis in enumerate(model.axes):
+        x = np.clip(bases[:, :, i], axis.support_lo, axis.support_hi) / scale
+        out[:, i] = np.clip(augmented_state(x, axis.order) @ np.asarray(axis.params, dtype=float), axis.force_lo_n, axis.force_hi_n)
+    return out
+
+
+def _window_force(packed: "_PackedModel", rows: list[list[float]]) -> list[float]:
     # Plain floats and Horner's rule: for 9 polynomials of degree ≤ 5 this is several times
     # faster than numpy's per-call overhead, which matters inside the 1 kHz loop.
-    packed = model.packed
-    rows = np.asarray(basis, dtype=float).T.tolist()
     out = [0.0, 0.0, 0.0]
     for i in range(N_AXES):
         total = 0.0
@@ -115,6 +129,13 @@ def evaluate_layers(model: ImpedanceModel, basis: np.ndarray) -> tuple[list[floa
                 acc = (acc + c) * x
             total += acc
         out[i] = min(max(total, packed.force_lo_list[i]), packed.force_hi_list[i])
+    return out
+
+
+def evaluate_layers(model: ImpedanceModel, basis: np.ndarray) -> tuple[list[float], list[float]]:
+    """The window's and the long-memory law's force, each per axis (zeros without a law)."""
+    rows = np.asarray(basis, dtype=float).T.tolist()
+    out = _window_force(model.packed, rows)
     memory = model.memory
     if memory is None:
         return out, [0.0, 0.0, 0.0]
