@@ -13,8 +13,9 @@ from shared.nima.memory import MemoryIdentifier, law_force_batch
 
 
 def press(depths_m: np.ndarray, stiffness_n_m: float = 400.0, rate_hz: float = 2000.0, x_m: float = 0.0):
-    """A tool pressing a linear spring surface at z = 0 down to each depth in turn, and back."""
-    z = -np.concatenate([np.linspace(0, d, 400) for d in depths_m for _ in (0,)] + [np.linspace(d, 0, 400) for d in depths_m[-1:]])
+    """A tool pressing a linear spring surface at z = 0 down to each depth in turn, back, and
+    resting on the surface for 50 ms (the contact's end is confirmed after 10 ms)."""
+    z = -np.concatenate([np.linspace(0, d, 400) for d in depths_m] + [np.linspace(d, 0, 400) for d in depths_m[-1:]] + [np.zeros(100)])
     n = len(z)
     t = np.arange(n) / rate_hz
     pos = np.column_stack([np.full(n, x_m), np.zeros(n), z])
@@ -84,10 +85,10 @@ def test_a_touch_at_the_same_place_goes_on_with_the_same_law() -> None:
     assert np.allclose(ident.anchor_m, anchor)
 
 
-@pytest.mark.parametrize("seed", [0, 3, 5])
+@pytest.mark.parametrize("seed", [0, 1, 3, 5])
 def test_holding_still_in_contact_keeps_the_force_with_the_memory(seed: int) -> None:
-    """Seeds whose hold is shallower than the window's anchor too (3, 5). Seed 1 holds
-    0.20 N and the two layers render it 0.14 N off: not yet covered."""
+    """Seeds whose hold is shallower than the window's anchor too (3, 5), and a light touch
+    (1: 0.20 N held, whose noisy magnitude dips below the contact's off threshold)."""
     from follower.world import PHASES, synthesize
     from nima_app.offline import OfflineConfig, run_offline
 

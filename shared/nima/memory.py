@@ -53,7 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.nima.contact import contact_transitions
+from shared.nima.contact import ContactDetector
 from shared.nima.features import N_AXES
 
 _VELOCITY_SCALE_M_S = 0.01
@@ -283,6 +283,7 @@ class MemoryIdentifier:
         self._penalty[-2 * N_AXES:, -2 * N_AXES:] += cfg.slope_ridge * np.eye(2 * N_AXES)
         self._anchor = np.zeros(3)
         self._onset = np.zeros(3)
+        self._detector = ContactDetector(cfg.contact_on_n, cfg.contact_off_n)
         self._in_contact = False
         self._touched = False
         """Whether any contact began yet: the first one anchors every axis."""
@@ -308,7 +309,7 @@ class MemoryIdentifier:
         force_n = np.asarray(force_n, dtype=float).reshape(len(t_s), N_AXES)
         start = 0
         cfg = self.config
-        for i, touching in contact_transitions(force_n, self._in_contact, cfg.contact_on_n, cfg.contact_off_n):
+        for i, touching in self._detector.transitions(t_s, force_n):
             self._accumulate(t_s[start:i], kin[start:i], force_n[start:i])
             start = i
             if touching:
@@ -429,7 +430,7 @@ class MemoryIdentifier:
             axes.append(self._project(theta, diag, self._f_lo[i], self._f_hi[i]))
         sign = 1.0 if normal is None or self._f_hi[normal] >= -self._f_lo[normal] else -1.0
         return MemoryLaw(tuple(axes), anchor_m=tuple(float(a) for a in self._anchor), in_contact=self._in_contact,  # type: ignore[arg-type]
-                         normal_axis=-1 if normal is None else normal, normal_sign=sign, contact_n=cfg.contact_on_n,
+                         normal_axis=-1 if normal is None else normal, normal_sign=sign, contact_n=cfg.contact_off_n,
                          place_m=cfg.same_place_m)
 
     def _project(self, theta: np.ndarray, weight: np.ndarray, f_lo: float, f_hi: float) -> MemoryAxis:

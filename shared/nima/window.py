@@ -22,7 +22,7 @@ from enum import Enum
 import numpy as np
 
 from shared.motion import MotionDefinition, anchored_basis
-from shared.nima.contact import contact_transitions
+from shared.nima.contact import ContactDetector
 from shared.nima.features import DEFAULT_FEATURE_SCALE, MAX_ORDER, N_AXES, N_FEATURES, N_QUANTITIES, PARAM_LIMIT, augmented_state
 from shared.nima.memory import MemoryConfig
 from shared.nima.least_squares import SufficientStats, polynomial_ranges, residual_sse, solve_all_orders
@@ -170,7 +170,7 @@ class Identifier:
         self._stats = SufficientStats()
         self._hold_stats = SufficientStats()
         self._reference = np.zeros(3)
-        self._in_contact = False
+        self._contact = ContactDetector(self.config.contact_on_n, self.config.contact_off_n)
         self._have_reference = False
         self._removed_since_rebuild = 0
         self._added_diag = np.zeros((N_AXES, N_FEATURES))
@@ -186,7 +186,7 @@ class Identifier:
 
     @property
     def in_contact(self) -> bool:
-        return self._in_contact
+        return self._contact.in_contact
 
     @property
     def stats(self) -> SufficientStats:
@@ -235,7 +235,7 @@ class Identifier:
         if t_s[0] < previous or np.any(np.diff(t_s) < 0):
             raise ValueError(f"time went backwards at {t_s[np.argmax(np.diff(np.concatenate([[previous], t_s])) < 0)]}")
         self._t_last = float(t_s[-1])
-        anchor_moved = self.motion_def is MotionDefinition.CONTACT_ONSET and self._update_contact(motion, force_n)
+        anchor_moved = self.motion_def is MotionDefinition.CONTACT_ONSET and self._update_contact(t_s, motion, force_n)
         phi = self._features(motion)
         ring = self._ring
         ring.push(t_s, motion, force_n, phi)
@@ -262,14 +262,13 @@ class Identifier:
         if anchor_moved or self._removed_since_rebuild >= max(ring.count, 1) or self._cancelled():
             self._rebuild()
 
-    def _update_contact(self, motion: np.ndarray, force_n: np.ndarray) -> bool:
+    def _update_contact(self, t_s: np.ndarray, motion: np.ndarray, force_n: np.ndarray) -> bool:
         """Hysteresis contact detector over a batch; True when the anchor moved (rebuild)."""
         moved = False
         if not self._have_reference:
             self._reference = motion[0, 0].copy()
             self._have_reference = moved = True
-        for i, touching in contact_transitions(force_n, self._in_contact, self.config.contact_on_n, self.config.contact_off_n):
-            self._in_contact = touching
+        for i, touching in self._contact.transitions(t_s, force_n):
             if touching:
                 moved = True
                 self._reference = motion[i, 0].copy()
