@@ -33,7 +33,7 @@ Choices, and why:
 * **The surface normal.** The axis whose force was largest and only ever pushed one way is the
   normal; it is fitted on its own indentation only (coupling terms would soak up whatever the
   hand did sideways while pressing). The other axes are a drag that exists only in contact:
-  their force is scaled by clamp(f_normal / ``contact_on_n``, 0, 1), so a hand that leaves the
+  their force is scaled by clamp(f_normal / ``contact_off_n``, 0, 1), so a hand that leaves the
   surface faster than the follower can report it feels no lateral force.
 * **More than one contact, indexed by place.** A contact that begins within ``same_place_m``
   of the last one's onset is the same place touched again, and its law goes on. Elsewhere, the
@@ -308,7 +308,6 @@ class MemoryIdentifier:
         kin = np.asarray(kin, dtype=float).reshape(len(t_s), 3, N_AXES)
         force_n = np.asarray(force_n, dtype=float).reshape(len(t_s), N_AXES)
         start = 0
-        cfg = self.config
         for i, touching in self._detector.transitions(t_s, force_n):
             self._accumulate(t_s[start:i], kin[start:i], force_n[start:i])
             start = i
