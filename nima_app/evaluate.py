@@ -33,7 +33,7 @@ import numpy as np
 
 from follower.world import WorldConfig
 from nima_app.lab import LabConfig, LabRun, run_lab
-from nima_app.metrics import kickback, kickback_ms_text, phase_stats
+from nima_app.metrics import error_stats, first_touch_unknown, kickback, kickback_ms_text, phase_stats
 from nima_app.scenario import PHASES, SCENARIOS
 
 METHODS = ("nima", "memory", "nima+memory", "ima", "dfr")
@@ -76,11 +76,15 @@ def summarize_run(run: LabRun, scenario, round_trip_s: float) -> dict:
     max_true = float(np.max(np.linalg.norm(run.true_n, axis=1)))
     saturated_s = float(np.sum(rendered_mag >= 0.99 * cfg.render.max_force_n)) / cfg.device.rate_hz
     max_force = float(rendered_mag.max())
+    t_touch, unknown = first_touch_unknown(run.leader_t_s, true, round_trip_s)
+    contact = phase == PHASES.index("contact")
     return {
         "method": cfg.method,
         "round_trip_s": round_trip_s,
         "phases": phase_errors(run, measured, phase, "measured"),
         "phases_vs_true": phase_errors(run, true, phase, "true"),
+        "first_touch": {"t_s": t_touch, "unknown_s": round_trip_s,
+                        "contact_after": error_stats(run.rendered_n, measured, contact & ~unknown)},
         "max_force_n": max_force,
         "max_true_force_n": max_true,
         "saturated_s": saturated_s,
@@ -200,14 +204,16 @@ def format_table(report: dict) -> str:
              f"(sensor noise floor {report['noise_floor_mae_n']:.3f} N)",
              "reference: the force measured for the same motion; released: zero, the right force for a handle let go; "
              "all: every sample against its phase's",
-             "contact*: against the noise-free force"]
+             "contact*: against the noise-free force; after 1st: contact without the round trip after the first touch, "
+             "when no news of the tissue can have reached the leader yet"]
     head = (f"{'method':12s}{'round trip s':>13s}" + "".join(f"{p:>10s}" for p in PHASES)
-            + f"{'all':>8s}{'contact*':>10s}{'max N':>8s}{'N>1':>6s}{'kick ms':>9s}{'stable':>8s}")
+            + f"{'all':>8s}{'contact*':>10s}{'after 1st':>10s}{'max N':>8s}{'N>1':>6s}{'kick ms':>9s}{'stable':>8s}")
     lines.append(head)
     for r in report["results"]:
         ph = r["phases"]
         lines.append(f"{r['method']:12s}{r['round_trip_s']:13.2f}" + "".join(_mae_text(ph[p], 10) for p in PHASES)
                      + _mae_text(ph["all"], 8) + _mae_text(r["phases_vs_true"]["contact"], 10)
+                     + _mae_text(r["first_touch"]["contact_after"], 10)
                      + f"{r['max_force_n']:8.2f}{r['nonlinear_fraction']:6.0%}{kickback_ms_text(r['kickback']):>9s}"
                      + f"{'yes' if r['stable'] else 'NO':>8s}")
     lines.append("kick ms: time after the hand lets go until the rendered force stays below 0.05 N "

@@ -44,6 +44,19 @@ def error_stats(rendered_n: np.ndarray, reference_n: np.ndarray, mask: np.ndarra
     return {"mae_n": float(err.mean()), "sd_n": float(err.std()), "samples": int(err.size)}
 
 
+def first_touch_unknown(t_s: np.ndarray, reference_n: np.ndarray, round_trip_s: float, on_n: float = 0.3) -> tuple[float | None, np.ndarray]:
+    """When the hand first touched (the first sample whose reference force reaches ``on_n``)
+    and the samples of the round trip after it: news of a contact reaches the leader one round
+    trip after the hand made it, so over that interval no method that learns the tissue from
+    the follower can know there is one. (None, all False) when nothing was touched."""
+    t_s = np.asarray(t_s, dtype=float)
+    touching = np.flatnonzero(np.linalg.norm(np.asarray(reference_n, dtype=float), axis=1) >= on_n)
+    if touching.size == 0:
+        return None, np.zeros(len(t_s), dtype=bool)
+    t_touch = float(t_s[touching[0]])
+    return t_touch, (t_s >= t_touch) & (t_s < t_touch + round_trip_s)
+
+
 def _reference_name(released: np.ndarray, held_reference: str) -> str:
     if not released.any():
         return held_reference

@@ -59,3 +59,17 @@ def test_kickback_that_never_settles_is_finite_and_flagged() -> None:
     assert out["settled"] is False
     assert out["time_to_below_0_05_n_s"] == pytest.approx(0.007)
     assert kickback_ms_text(out) == "≥ 7"  # a lower bound: the whole released interval
+
+
+def test_the_first_touch_is_unknown_for_one_round_trip() -> None:
+    from nima_app.metrics import first_touch_unknown
+
+    t = np.arange(0, 3, 1e-3)
+    force = np.zeros((len(t), 3))
+    force[t >= 1.2, 2] = 2.0  # touches at 1.2 s
+    force[(t >= 2.0) & (t < 2.1), 2] = 0.0  # lifts and touches again: not a first touch
+    t_touch, unknown = first_touch_unknown(t, force, 0.3)
+    assert t_touch == pytest.approx(1.2)
+    assert unknown.sum() == 300 and t[unknown][0] == pytest.approx(1.2) and t[unknown][-1] < 1.5
+    assert first_touch_unknown(t, force, 0.0)[1].sum() == 0, "at zero delay nothing is unknown"
+    assert first_touch_unknown(t, np.zeros_like(force), 0.3) == (None, pytest.approx(np.zeros(len(t), dtype=bool)))
