@@ -254,8 +254,10 @@ class FollowerPipeline:
         return model
 
     def _encode_model(self, t_s: float, model: ImpedanceModel) -> bytes:
-        msg = protocol.impedance_msg(model, seq=self._model_seq, stamp_ns=self._stamp_ns(t_s),
-                                     window_end_ns=self._stamp_ns(model.window_end_s))
+        # One clock reading: the window's end is the model's newest sample, never after the stamp.
+        stamp_ns = self._stamp_ns(t_s)
+        window_end_ns = max(stamp_ns - max(int(round((t_s - model.window_end_s) * 1e9)), 0), 0)
+        msg = protocol.impedance_msg(model, seq=self._model_seq, stamp_ns=stamp_ns, window_end_ns=window_end_ns)
         self._model_seq += 1
         self.counters.published += 1
         self._sent_model, self._sent_t_s = model, t_s

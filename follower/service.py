@@ -153,7 +153,7 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
     leader_subscriber = session.liveliness().declare_subscriber(keys.alive(config.arm, "leader"), leader.on_sample, history=True)
     publishers = {kind: session.declare_publisher(key, **REAL_TIME) for kind, key in
                   (("impedance", keys.impedance(config.arm)), ("force", keys.force(config.arm)))}
-    status_pub = session.declare_publisher(keys.status(config.arm))
+    status_pub = session.declare_publisher(keys.status(config.arm, "follower"))
     meter = RateMeter()
     next_status, status_seq, histogram = 0.0, 0, [0] * 5
     sent = {kind: [0, 0] for kind in publishers}

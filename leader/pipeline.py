@@ -21,7 +21,7 @@ from leader.mapping import VIEW_TO_CAMERA, HandEyeConfig, HandEyeMapping
 from shared import protocol
 from shared.geometry import matrix_from_quat
 from shared.motion import MotionConfig, MotionTracker
-from shared.nima import FeedbackMethod, ForceRenderer, ImpedanceModel, RenderConfig, leader_basis
+from shared.nima import MAX_ORDER, FeedbackMethod, ForceRenderer, ImpedanceModel, RenderConfig, leader_basis
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,8 @@ class LeaderPipeline:
         self.config = config
         self._stamp_ns = stamp_ns or (lambda t: max(int(round(t * 1e9)), 0))
         self.model_stamp_ns: int | None = None
+        self.order_histogram = [0] * MAX_ORDER
+        """How often each order N = 1 … 5 was in an accepted model, per axis (the status')."""
         """Sender's stamp of the model in use (for publish → apply latency)."""
         self.renderer = ForceRenderer(config.render)
         self.tracker = MotionTracker(config.motion)
@@ -92,6 +94,8 @@ class LeaderPipeline:
         if msg is not None:
             self.model, self._model_received_s = protocol.impedance_model(msg), t_s
             self.model_stamp_ns = msg.stamp_ns
+            for n in self.model.orders:
+                self.order_histogram[n - 1] += 1
 
     def on_force(self, t_s: float, data: bytes) -> None:
         """A force message that arrived at ``t_s``."""

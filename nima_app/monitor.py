@@ -88,7 +88,7 @@ def run_monitor(session, config: MonitorConfig, stop: threading.Event | None = N
     received = dict.fromkeys(names, 0)
     statuses = Inbox()
     subs = [*channels.values(),
-            session.declare_subscriber(keys.status(config.arm), lambda s: statuses.put(time.monotonic(), s.payload.to_bytes()))]
+            session.declare_subscriber(keys.every_status(config.arm), lambda s: statuses.put(time.monotonic(), s.payload.to_bytes()))]
     start = time.monotonic()
     period = 1.0 / config.rate_hz
     motion = model = measured = None

@@ -49,7 +49,7 @@ def access_control(role: str, trusted_cns: tuple[str, ...] | None = None) -> dic
         {"id": "own presence", "permission": "allow", "flows": ["egress"], "messages": ["liveliness_token"],
          "key_exprs": [every_arm(f"alive/{role}")]},
         {"id": "stop", "permission": "allow", "flows": ["ingress", "egress"], "messages": ["put"], "key_exprs": [keys.ESTOP]},
-        {"id": "status", "permission": "allow", "flows": ["ingress", "egress"], "messages": ["put"], "key_exprs": [every_arm("status")]},
+        {"id": "status", "permission": "allow", "flows": ["ingress", "egress"], "messages": ["put"], "key_exprs": [every_arm("status/*")]},
         {"id": "watch", "permission": "allow", "flows": ["ingress", "egress"], "messages": WATCH, "key_exprs": [f"{keys.PREFIX}/**"]},
     ]
     return {

@@ -5,12 +5,13 @@ Layout (``<arm>`` names one leader/follower pair, e.g. ``left`` or ``psm1``)::
     nima/<arm>/motion         leader -> follower   MotionMsg, 1 kHz
     nima/<arm>/impedance      follower -> leader   ImpedanceMsg, ~100 Hz
     nima/<arm>/force          follower -> any      ForceMsg, 1 kHz (optional)
-    nima/<arm>/status         both -> any          StatusMsg, 1-10 Hz
+    nima/<arm>/status/<role>  each side -> any     StatusMsg, 1-10 Hz, one key per sender
     nima/<arm>/alive/<role>   liveliness token     presence of "leader" / "follower"
     nima/estop                any -> all followers emergency stop, for every arm at once
 
 The arm is its own key chunk so that one arm's traffic can be selected, recorded or routed with a
-single wildcard (``nima/left/**``) and all arms' status with ``nima/*/status``. Names are checked
+single wildcard (``nima/left/**``) and all arms' status with ``nima/*/status/*``. Each side
+reports on a key of its own, so that a receiver filtering ``seq`` per key sees one counter. Names are checked
 here, once, because a ``/`` or a wildcard character smuggled into an arm name would silently turn
 a publisher into one that writes on, or a subscriber into one that hears, other arms' keys.
 See ``docs/protocol.md`` for the messages carried on each key.
@@ -52,9 +53,14 @@ def force(arm: str) -> str:
     return f"{PREFIX}/{_arm(arm)}/force"
 
 
-def status(arm: str) -> str:
-    """Key on which both sides of ``arm`` publish their health."""
-    return f"{PREFIX}/{_arm(arm)}/status"
+def status(arm: str, role: str) -> str:
+    """Key on which ``role`` ("leader" or "follower") of ``arm`` publishes its health."""
+    return f"{PREFIX}/{_arm(arm)}/status/{_role(role)}"
+
+
+def every_status(arm: str) -> str:
+    """Key expression of both sides' health on ``arm``."""
+    return f"{PREFIX}/{_arm(arm)}/status/*"
 
 
 def alive(arm: str, role: str) -> str:
@@ -63,6 +69,10 @@ def alive(arm: str, role: str) -> str:
     The role must be one of ``ROLES``: a misspelt role would declare a token nobody watches, and
     the other side would treat a live peer as gone.
     """
+    return f"{PREFIX}/{_arm(arm)}/alive/{_role(role)}"
+
+
+def _role(role: str) -> str:
     if role not in ROLES:
         raise ValueError(f"invalid role {role!r}: expected one of {ROLES}")
-    return f"{PREFIX}/{_arm(arm)}/alive/{role}"
+    return role

@@ -9,7 +9,9 @@ def test_layout() -> None:
     assert keys.motion("left") == "nima/left/motion"
     assert keys.impedance("left") == "nima/left/impedance"
     assert keys.force("left") == "nima/left/force"
-    assert keys.status("left") == "nima/left/status"
+    assert keys.status("left", "leader") == "nima/left/status/leader"
+    assert keys.status("left", "follower") == "nima/left/status/follower"
+    assert keys.every_status("left") == "nima/left/status/*"
     assert keys.alive("left", "leader") == "nima/left/alive/leader"
     assert keys.alive("left", "follower") == "nima/left/alive/follower"
     assert keys.ESTOP == "nima/estop"
@@ -18,8 +20,8 @@ def test_layout() -> None:
 
 def test_keys_of_one_arm_are_distinct_and_differ_between_arms() -> None:
     def all_keys(arm: str) -> list[str]:
-        per_arm = [keys.motion, keys.impedance, keys.force, keys.status]
-        return [f(arm) for f in per_arm] + [keys.alive(arm, r) for r in keys.ROLES]
+        per_arm = [keys.motion, keys.impedance, keys.force]
+        return [f(arm) for f in per_arm] + [k(arm, r) for r in keys.ROLES for k in (keys.alive, keys.status)]
 
     a, b = all_keys("psm1"), all_keys("psm2")
     assert len(set(a)) == len(a)
@@ -38,7 +40,8 @@ def test_valid_arm_names(arm: str) -> None:
 )
 @pytest.mark.parametrize(
     "make",
-    [keys.motion, keys.impedance, keys.force, keys.status, lambda arm: keys.alive(arm, "leader")],
+    [keys.motion, keys.impedance, keys.force, keys.every_status, lambda arm: keys.alive(arm, "leader"),
+     lambda arm: keys.status(arm, "follower")],
 )
 def test_invalid_arm_names_raise(make, arm) -> None:
     with pytest.raises(ValueError, match="arm"):
@@ -49,3 +52,5 @@ def test_invalid_arm_names_raise(make, arm) -> None:
 def test_invalid_roles_raise(role) -> None:
     with pytest.raises(ValueError, match="role"):
         keys.alive("left", role)
+    with pytest.raises(ValueError, match="role"):
+        keys.status("left", role)

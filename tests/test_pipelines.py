@@ -419,3 +419,26 @@ def test_leader_without_hand_eye_passes_motion_and_force_through() -> None:
     np.testing.assert_array_equal(force, leader.force_n)
     with pytest.raises(ValueError, match="unit quaternion"):
         LeaderConfig(camera_quat_wxyz=(1.0, 1.0, 0.0, 0.0))
+
+
+def test_a_model_never_ends_its_window_after_its_stamp_on_the_wall_clock() -> None:
+    """The services stamp with the wall clock, read when the message is made: the window's end
+    (its newest sample) must still come out at or before the stamp, or latency reads negative."""
+    import time
+
+    world = SurgicalWorld(WorldConfig(), seed=1)
+    cfg = WorldConfig()
+    pipe = FollowerPipeline(FollowerConfig(), NominalCompensation(cfg.tool_mass_kg, cfg.trocar), stamp_ns=lambda _t: time.time_ns())
+    msgs = [protocol.decode(p, protocol.ImpedanceMsg) for _, kind, p in _run_follower(world, pipe, 0.5) if kind == "impedance"]
+    assert msgs and all(m.window_end_ns <= m.stamp_ns for m in msgs)
+    assert all(m.stamp_ns - m.window_end_ns < 10_000_000 for m in msgs), "the newest sample is the one just taken"
+
+
+def test_the_leader_counts_the_orders_of_the_models_it_accepts() -> None:
+    leader = LeaderPipeline(LeaderConfig())
+    assert leader.order_histogram == [0] * 5
+    for seq in range(3):
+        leader.on_impedance(seq * 0.01, _impedance(seq, seq * 0.01))
+    leader.on_impedance(0.05, _impedance(1, 0.05))  # out of order: dropped, not counted
+    leader.on_impedance(0.06, b"\x00junk")  # invalid: not counted
+    assert leader.order_histogram == [9, 0, 0, 0, 0]

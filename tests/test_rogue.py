@@ -69,7 +69,7 @@ def test_services_survive_a_rogue_peer_on_every_key(tmp_path) -> None:
             # one it counts as sent reaches the follower and can be counted there.
             pubs = {kind: rogue.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK) for kind, key in
                     (("motion", keys.motion("left")), ("impedance", keys.impedance("left")), ("force", keys.force("left")),
-                     ("status", keys.status("left")))}
+                     ("status", keys.status("left", "leader")))}
             time.sleep(1.0)  # the leader's motion seq is well past the replayed ones by now
             end, step = time.monotonic() + FLOOD_S, 0
             while time.monotonic() < end:
