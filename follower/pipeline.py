@@ -44,7 +44,7 @@ class FollowerConfig:
     motion_source: MotionSource = MotionSource.COMMAND
     publish_hz: float = 100.0
     """Rate at which models are identified (and, with ``publish="fixed"``, published)."""
-    publish: str = "fixed"
+    publish: str = "change"
     """``fixed``: every model; ``change``: only a model the leader would feel as different from
     the last one sent (``perceptibly_different``), or after ``keepalive_s`` without one."""
     jnd_fraction: float = 0.08

@@ -51,7 +51,7 @@ class FollowerServiceConfig:
     """Record every message sent and received, the tip force and the arm's targets to this file
     as they happen (``shared/recording.py``): readable up to ~50 ms before a crash; ``nima
     replay`` shows it."""
-    publish: str = "fixed"
+    publish: str = "change"
     """``fixed``: every model at 100 Hz; ``change``: only perceptible changes, plus a keep-alive."""
     extractor: str = "nominal"
     """``nominal`` (tare, nominal weight and friction), ``gravity`` (a fitted gravity model in

@@ -510,7 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--seed", type=int)
             p.add_argument("--publish", choices=("fixed", "change"),
                            help="fixed: every model at 100 Hz; change: only when the leader would feel the difference "
-                                "(force JND 8 %%, 0.05 N near zero), with a 50 ms keep-alive (default fixed)")
+                                "(force JND 8 %%, 0.05 N near zero, in either layer), with a 50 ms keep-alive (default change)")
         else:
             p.add_argument("--wait-follower-s", type=positive, help="how long to wait for the follower (default 20)")
         add_zenoh_arguments(p)
@@ -609,7 +609,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="round-trip delay through a relay between the two [s], half each way (default 0)")
     retire_one_way(p, "--delay-s", "--round-trip-s", "s")
     p.add_argument("--method", choices=("nima", "ima", "dfr"), default="nima")
-    p.add_argument("--publish", choices=("fixed", "change"), default="fixed", help="the follower's publication mode (default fixed)")
+    p.add_argument("--publish", choices=("fixed", "change"), default="change", help="the follower's publication mode (default change)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write the summary to this file")
     p.add_argument("--arms", type=_arm_names, default=("left",), metavar="NAMES",

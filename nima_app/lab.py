@@ -40,7 +40,7 @@ class LabConfig:
     jitter_s: float = 0.0
     loss: float = 0.0
     seed: int = 0
-    publish: str = "fixed"
+    publish: str = "change"
     """The follower's publication: every model (``fixed``) or perceptible changes (``change``)."""
     extractor: str = "nominal"
     """Tip force from the sensor: ``nominal`` (offset, weight and friction removed with nominal

@@ -164,7 +164,7 @@ def summarize(result: dict, duration_s: float, round_trip_s: float = 0.0) -> dic
 
 
 def run_services_demo(duration_s: float = 10.0, method: str = "nima", seed: int = 0, json_path: str | None = None,
-                      out_dir: Path = Path("out/demo"), round_trip_s: float = 0.0, publish: str = "fixed",
+                      out_dir: Path = Path("out/demo"), round_trip_s: float = 0.0, publish: str = "change",
                       arms: tuple[str, ...] = ("left",)) -> int:
     try:
         results = run_arms(out_dir, arms, duration_s, method, seed, round_trip_s=round_trip_s, follower_extra=("--publish", publish))

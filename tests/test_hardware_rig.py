@@ -229,7 +229,8 @@ def test_the_follower_service_runs_on_the_hardware_rig(kortex, bota, bus, config
     # Sensor-paced: one sample per frame; a model every 1/100 s of sensor time after the tare.
     assert stats["samples"] > 0.6 * 400 * 1.0
     assert stats["samples"] <= stats["loop"]["ticks"] <= stats["samples"] + 1  # one sample per pass
-    assert models >= 0.6 * 100 * (1.0 - 0.2) and 500 < nbytes / models < 4000  # an ImpedanceMsg with its long-memory law
+    # On change: at least the 50 ms keep-alive.
+    assert models >= 0.6 * 20 * (1.0 - 0.2) and 500 < nbytes / models < 4000  # an ImpedanceMsg with its long-memory law
     saved = np.load(record)
     assert "true_n" not in saved.files and len(saved["measured_n"]) == stats["samples"]
     assert kortex.open_links == set() and [bus.servo(i).get("Torque Enable") for i in IDS] == [0, 0, 0, 0]

@@ -157,8 +157,10 @@ def test_clean_run_counters(method: str) -> None:
     assert c["to_leader"]["lost"] == 0 and c["to_follower"]["lost"] == 0
     assert c["to_follower"]["sent"] == len(run.leader_t_s)  # one motion message per haptic tick
     active_s = SCENARIO.duration_s - 0.2  # after the follower's tare
-    rate = 1000.0 if method == "dfr" else 100.0
-    assert abs(c["to_leader"]["sent"] - rate * active_s) <= 2 + 0.002 * rate * active_s
+    if method == "dfr":
+        assert abs(c["to_leader"]["sent"] - 1000.0 * active_s) <= 2 + 0.002 * 1000.0 * active_s
+    else:  # on change: at most every 100 Hz model, at least the 50 ms keep-alive
+        assert 20.0 * active_s - 2 <= c["to_leader"]["sent"] <= 100.0 * active_s + 2
     assert c["to_leader"]["bytes"] > c["to_leader"]["sent"] * 20
     assert c["to_follower"]["bytes"] > c["to_follower"]["sent"] * 20
     if method != "dfr":

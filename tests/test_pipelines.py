@@ -44,7 +44,7 @@ def _run_follower(world, pipe, seconds: float) -> list[tuple[float, str, bytes]]
 
 
 def test_follower_silent_while_taring_then_publishes_impedance_at_publish_hz() -> None:
-    world, pipe = _follower()
+    world, pipe = _follower(publish="fixed")
     assert pipe.config.publish_hz == 100.0
     tare = _run_follower(world, pipe, pipe.config.tare_s - 0.002)
     assert tare == []
@@ -351,7 +351,7 @@ def test_perceptibly_different_follows_the_force_jnd() -> None:
 
 
 def test_change_triggered_publication_sends_fewer_models_with_a_keepalive() -> None:
-    fixed_world, fixed = _follower()
+    fixed_world, fixed = _follower(publish="fixed")
     change_world, change = _follower(publish="change")
     for pipe in (fixed, change):
         for k in range(2000):  # 1 s: rest, then press into the tissue and hold

@@ -142,7 +142,7 @@ def test_a_leader_with_a_ca_issued_certificate_drives_the_follower(pki, tmp_path
     l_stats = json.loads((tmp_path / "l.json").read_text())
     sent = l_stats["sent"]["nima/left/motion"][0]
     assert sent > 300 and f_stats["motion_received"] >= 0.99 * sent and f_stats["motion_invalid"] == 0
-    assert l_stats["received"][keys.impedance("left")][0] > 100 and l_stats["invalid"] == 0
+    assert l_stats["received"][keys.impedance("left")][0] > 40 and l_stats["invalid"] == 0  # 2 s of 50 ms keep-alives
 
 
 def test_peers_without_a_ca_issued_certificate_reach_nothing(pki, tmp_path) -> None:
@@ -162,7 +162,7 @@ def test_peers_without_a_ca_issued_certificate_reach_nothing(pki, tmp_path) -> N
         print(f"{name}: sent {result['sent']} motion, heard {result['heard']}, liveliness {result['tokens']}")
         assert result["sent"] > 500, name
         assert result["heard"] == {} and result["tokens"] == [], name
-    assert attacked["sent"][keys.impedance("left")][0] > 300  # the follower was publishing all along
+    assert attacked["sent"][keys.impedance("left")][0] > 100  # the follower was publishing all along (a 50 ms keep-alive)
     assert attacked["motion_received"] == 0
 
     # The control: the same attack with the leader's certificate gets through both ways.
@@ -266,7 +266,7 @@ def test_a_tls_leader_takes_forces_only_from_its_followers(pki, tmp_path) -> Non
     print(f"forces received by the leader: from the monitor's certificate {watcher['received'][keys.force('left')][0]}, "
           f"from the follower's {trusted['received'][keys.force('left')][0]}")
     assert watcher["received"][keys.force("left")][0] == 0  # NIMA's follower sends no forces itself
-    assert watcher["received"][keys.impedance("left")][0] > 100  # while the real models flow
+    assert watcher["received"][keys.impedance("left")][0] > 40  # while the real models flow (2 s of keep-alives)
     assert trusted["received"][keys.force("left")][0] > 400
 
 

@@ -48,9 +48,10 @@ def test_services_exchange_valid_messages_only(services_run) -> None:
     sent, nbytes = follower["sent"][impedance_key]
     received, _ = leader["received"][impedance_key]
     assert follower["sent"][force_key][0] == 0  # NIMA sends parameters, not forces
-    # One model per 20 sensor samples (100 Hz at 2 kHz), counted in sensor time, not wall time.
+    # One model identified per 20 sensor samples (100 Hz at 2 kHz), counted in sensor time, not
+    # wall time; sent on change, so at most each of them and at least the 50 ms keep-alive.
     tared = follower["samples"] - int(0.2 * 2000)
-    assert abs(sent - tared / 20) <= 3
+    assert tared / 100 - 3 <= sent <= tared / 20 + 3
     assert 0 < received <= sent
     assert 500 < nbytes / sent < 4000  # one ImpedanceMsg with its long-memory law (about 2 kB)
     # Every motion message arrives but for the first few, sent while the route was being set up.

@@ -81,7 +81,7 @@ def test_services_on_two_hosts_over_their_own_addresses(two_hosts, tmp_path) -> 
     sent = l_stats["sent"]["nima/left/motion"][0]
     assert sent > 400  # 4 s of the leader's loop, at whatever rate the host runs it
     assert f_stats["motion_received"] >= 0.99 * sent  # and its commands crossed the veth
-    assert l_stats["received"]["nima/left/impedance"][0] > 100  # and the models came back
+    assert l_stats["received"]["nima/left/impedance"][0] > 50  # and the models came back (2.5 s of 50 ms keep-alives)
     assert l_stats["invalid"] == 0
 
 
