@@ -23,13 +23,15 @@ recorded as long as the loop runs at all, whatever the writer was doing when it 
 the GIL while encoding does not count as running: a batch (``BATCH_BYTES``) takes a millisecond or
 two to encode, and a writer that needs longer is one the host is not running. The one time the loop
 does not take over is while the writer's ``write`` has not yet reached the kernel, which the loop
-sees from the file's size (``fstat``) not having grown by it, and while the writer is in ``fsync``:
-that is a slow disk, the loop's own ``write`` would only queue behind the writer's on the file, and
-the loop must never wait for a disk. A writer that is back from ``write`` but not run again is
-overtaken like any other. If both drain at once they write some records twice; every record carries
-its sequence number and the reader keeps the first copy of each, in sequence order. That costs a
-few bytes per record and a sort in the reader, and it is what lets the loop write without waiting
-for any lock the writer may hold while it is not running.
+sees from the file's size (``fstat``) not having grown by it, while the writer is in ``fsync``,
+and once a write took longer than ``SLOW_WRITE_S`` to reach the kernel or to return, until one
+is fast again: that is a slow disk, the loop's own ``write`` would only queue behind the
+writer's on the file or wait as long, and the loop must never wait for a disk. A writer that is
+back from a fast ``write`` but not run again is overtaken like any other. If both drain at once
+they write some records twice; every record carries its sequence number and the reader keeps the
+first copy of each, in sequence order. That costs a few bytes per record and a sort in the reader,
+and it is what lets the loop write without waiting for any lock the writer may hold while it is
+not running.
 
 A file named by a path is opened with ``O_APPEND``: each drain is one ``write`` of whole frames,
 and POSIX has the kernel place each such write at the end of the file with no other
@@ -126,6 +128,10 @@ against allocating what a damaged length claims."""
 TAKEOVER_GRACE_S = 0.025
 """How long past a due drain the writer may go without running before the loop's next record
 drains."""
+
+SLOW_WRITE_S = 0.01
+"""A write that took longer than this to reach the kernel or to return is a slow disk: until a
+write is fast again, the loop does not take over (its own write would wait as long)."""
 
 YIELD_AFTER_S = 0.0003
 """Encoding time after which the writer releases the GIL once (a few hundred records). A loop
@@ -232,6 +238,10 @@ class SessionRecorder:
         self._writer_in_kernel_until = 0
         """While the writer is in ``write``: the file size once that write is in the kernel
         (infinite in ``fsync``); 0 otherwise. See the module's docstring."""
+        self._disk_slow = False
+        """Whether the last write took longer than ``SLOW_WRITE_S``."""
+        self._writer_writing_since_s: float | None = None
+        """When the writer's current ``write`` began (None: not in one)."""
         self._loop_due_s = 0.0
         """The earliest next drain by the loop, one flush interval and the grace after its last:
         a writer that is not run at all gets a drain per interval from the loop, not one per record."""
@@ -343,9 +353,13 @@ class SessionRecorder:
     def _take_over(self) -> None:
         """A drain on the loop's own time: the writer has not run for the grace past a due drain."""
         in_kernel_until = self._writer_in_kernel_until
-        if in_kernel_until and self._file_size() < in_kernel_until:
-            # The writer's write is still on its way into the kernel: a slow disk, which the
-            # loop's own write would wait for. Look again at the next record after a tick.
+        on_its_way = bool(in_kernel_until) and self._file_size() < in_kernel_until
+        since = self._writer_writing_since_s
+        if on_its_way and since is not None and time.monotonic() - since > SLOW_WRITE_S:
+            self._disk_slow = True  # until a write is fast again
+        if on_its_way or self._disk_slow:
+            # The writer's write is still on its way into the kernel, or a write was slow: a slow
+            # disk, which the loop's own write would wait for. Look again after a tick.
             self._loop_due_s = time.monotonic() + 0.001
             return
         if self._drain(self._loop, writer_thread=False):
@@ -375,6 +389,7 @@ class SessionRecorder:
                 yield base + i, records, i
 
     def _write(self, data: bytes | bytearray, side: _Drainer) -> None:
+        start_s = time.monotonic()
         view = memoryview(data)
         while view:
             # A regular file takes the whole buffer in one write (the module's docstring); a short
@@ -385,6 +400,7 @@ class SessionRecorder:
                 continue
             view = view[n:]
         self._file.flush()
+        self._disk_slow = time.monotonic() - start_s > SLOW_WRITE_S
         side.bytes += len(data)
 
     def _write_batch(self, side: _Drainer, start: int, until: int, writer_thread: bool) -> int:
@@ -423,8 +439,13 @@ class SessionRecorder:
                 # A drain by the loop landing meanwhile grows the file too and can let the loop in
                 # early; its next write then queues behind this one, once.
                 self._writer_in_kernel_until = self._file_size() + len(chunk)
-                self._writer_due_s = time.monotonic() + TAKEOVER_GRACE_S
-            self._write(chunk, side)
+                now_s = time.monotonic()
+                self._writer_writing_since_s, self._writer_due_s = now_s, now_s + TAKEOVER_GRACE_S
+            try:
+                self._write(chunk, side)
+            finally:
+                if writer_thread:
+                    self._writer_writing_since_s = None
             if writer_thread:
                 self._writer_in_kernel_until = 0
                 self._writer_due_s = time.monotonic() + TAKEOVER_GRACE_S

@@ -152,8 +152,19 @@ def test_a_full_queue_refuses_new_records_counts_them_and_marks_the_hole(tmp_pat
     assert replay_summary(session)["dropped"] == 90
 
 
-def test_the_loop_never_waits_for_a_slow_disk(tmp_path) -> None:
-    slow = SlowFile(tmp_path / "slow.nrec", delay_s=0.15)
+class StallingFile(SlowFile):
+    """A slow disk whose writer thread, once its write is in the kernel, is not run for a while
+    (a busy host): the loop would take over, and its own write would wait as long."""
+
+    def flush(self) -> None:
+        super().flush()
+        if threading.current_thread() is not threading.main_thread() and self.writes > 1:
+            time.sleep(0.1)
+
+
+@pytest.mark.parametrize("file_type", [SlowFile, StallingFile])
+def test_the_loop_never_waits_for_a_slow_disk(tmp_path, file_type) -> None:
+    slow = file_type(tmp_path / "slow.nrec", delay_s=0.15)
     payload = _motion(1)
     calls_s = []
     with SessionRecorder(slow, "leader", "left") as rec:
