@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from leader.mapping import VIEW_TO_CAMERA, HandEyeConfig, HandEyeMapping
+from leader.motion_deadband import DeadbandConfig, MotionDeadband
 from shared import protocol
 from shared.geometry import matrix_from_quat
 from shared.motion import MotionConfig, MotionTracker
@@ -33,6 +34,8 @@ class LeaderConfig:
     """Map the handle into the laparoscope's view: motion scaled and turned into the follower's
     base frame, forces turned back and multiplied by the adjustable gain. None: the handle's
     frame is the follower's base frame, at scale 1 (the simulated console)."""
+    deadband: DeadbandConfig = field(default_factory=DeadbandConfig)
+    """Which motion samples are sent (``leader.motion_deadband``); off by default: every tick."""
     camera_quat_wxyz: tuple[float, float, float, float] | None = None
     """The laparoscope's orientation in the follower's base frame (camera axes: x right, y down
     in the image, z along the optical axis). None: the neutral camera, whose view is the device
@@ -57,6 +60,7 @@ class LeaderPipeline:
         self.config = config
         self._stamp_ns = stamp_ns or (lambda t: max(int(round(t * 1e9)), 0))
         self.model_stamp_ns: int | None = None
+        self.deadband = MotionDeadband(config.deadband)
         self.order_histogram = [0] * MAX_ORDER
         """How often each order N = 1 … 5 was in an accepted model, per axis (the status')."""
         """Sender's stamp of the model in use (for publish → apply latency)."""
@@ -126,8 +130,9 @@ class LeaderPipeline:
         self.estopped = True
         self.renderer.reset()
 
-    def step(self, t_s: float, state) -> tuple[np.ndarray, bytes]:
-        """READ (state) → COMPUTE → the force to WRITE to the device, and the motion message.
+    def step(self, t_s: float, state) -> tuple[np.ndarray, bytes | None]:
+        """READ (state) → COMPUTE → the force to WRITE to the device, and the motion message
+        (None: inside the motion deadband, nothing to send this tick).
 
         A handle that is not held sends its motion with the clutch engaged: the arm holds, so a
         released handle drifting or pushed by a force never drags the tool.
@@ -146,9 +151,11 @@ class LeaderPipeline:
             force = self.renderer.step(t_s, self.model, t_s - self._model_received_s, basis, speed, state.held)
         self.force_n = force
         self.device_force_n = force if self.mapping is None else self.mapping.map_force(force, self.camera_rot)
+        grip = float(np.clip(state.grip, 0.0, 1.0))
+        if not self.deadband.should_send(t_s, pos_m, vel_m_s, state.quat_wxyz, grip, not state.held, bool(state.held)):
+            return self.device_force_n, None
         msg = protocol.MotionMsg(seq=self._seq, stamp_ns=self._stamp_ns(t_s), pos_m=pos_m, vel_m_s=vel_m_s,
-                                 quat_wxyz=state.quat_wxyz, grip=float(np.clip(state.grip, 0.0, 1.0)),
-                                 clutch=not state.held, held=bool(state.held))
+                                 quat_wxyz=state.quat_wxyz, grip=grip, clutch=not state.held, held=bool(state.held))
         self._seq += 1
         return self.device_force_n, protocol.encode(msg)
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from leader.devices.omega import OmegaConfig
 from leader.mapping import HandEyeConfig
+from leader.motion_deadband import DeadbandConfig
 from leader.pipeline import LeaderConfig, LeaderPipeline
 from shared import keys
 from shared.files import save_npz
@@ -43,6 +44,9 @@ class LeaderServiceConfig:
     wait_follower_s: float = 20.0
     """How long to wait for the follower's liveliness token before starting."""
     render: RenderConfig = field(default_factory=RenderConfig)
+    deadband: DeadbandConfig = field(default_factory=DeadbandConfig)
+    """Which motion samples are sent (``leader.motion_deadband``): off by default, every tick;
+    e.g. ``--set deadband.position_m=0.0001`` sends a sample when the hand moved 0.1 mm."""
     scenario: str = "peg-transfer"
     """What the simulated operator does with the ``sim`` handle (``nima_app.scenario.SCENARIOS``):
     ``peg-transfer`` (the thesis' task) or ``press-and-hold`` (press on the tissue, then hold
@@ -67,7 +71,7 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
         raise ValueError(f"method must be nima, ima or dfr, got {config.method!r}")
     method = FeedbackMethod.DFR if config.method == "dfr" else FeedbackMethod.NIMA
     clock = LoopClock(1e-3)
-    pipeline = LeaderPipeline(LeaderConfig(method=method, render=config.render, hand_eye=config.hand_eye,
+    pipeline = LeaderPipeline(LeaderConfig(method=method, render=config.render, hand_eye=config.hand_eye, deadband=config.deadband,
                                            camera_quat_wxyz=config.camera_quat_wxyz), stamp_ns=lambda _t: time.time_ns())
     impedance, force = Latest(), Latest()
     impedance_seq = SeqGaps()  # every sample as it arrives: the loop keeps only the newest
@@ -140,12 +144,13 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
                 state = replace(state, grip=grip(t))
             rendered, motion = pipeline.step(t, state)
             device.command(rendered)
-            publisher.put(motion)
             rec.measured(now, "handle_pos_m", state.pos_m)
             rec.rendered(now, pipeline.force_n)
-            rec.sent(now, motion_key, motion)
-            sent[0] += 1
-            sent[1] += len(motion)
+            if motion is not None:  # None: inside the motion deadband
+                publisher.put(motion)
+                rec.sent(now, motion_key, motion)
+                sent[0] += 1
+                sent[1] += len(motion)
             if t >= next_status:  # health at 2 Hz
                 next_status = t + 0.5
                 meter.set_total("motion", *sent)

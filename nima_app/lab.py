@@ -19,6 +19,7 @@ from follower.pipeline import FollowerConfig, FollowerPipeline, follower_config_
 from follower.tip_force import NominalCompensation
 from follower.world import SurgicalWorld, WorldConfig
 from leader.devices.sim import HandConfig, SimDeviceConfig, SimHapticDevice, SimOperatorHand
+from leader.motion_deadband import DeadbandConfig
 from leader.pipeline import LeaderConfig, LeaderPipeline
 from nima_app.link import LinkConfig, SimLink
 from nima_app.scenario import PegTransfer
@@ -49,6 +50,8 @@ class LabConfig:
     tfe_model: str | None = None
     world: WorldConfig = field(default_factory=WorldConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
+    deadband: DeadbandConfig = field(default_factory=DeadbandConfig)
+    """Which motion samples the leader sends (off by default: every tick)."""
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
     device: SimDeviceConfig = field(default_factory=SimDeviceConfig)
     hand: HandConfig = field(default_factory=HandConfig)
@@ -123,7 +126,7 @@ def run_lab(config: LabConfig, scenario: PegTransfer | None = None,
     world = SurgicalWorld(config.world, seed=config.seed)
     follower = FollowerPipeline(follower_config(config), _extractor(config, world))
     method = FeedbackMethod.DFR if config.method == "dfr" else FeedbackMethod.NIMA
-    leader = LeaderPipeline(LeaderConfig(method=method, render=config.render))
+    leader = LeaderPipeline(LeaderConfig(method=method, render=config.render, deadband=config.deadband))
     device = SimHapticDevice(config.device, SimOperatorHand(config.hand, scenario.path))
     link = LinkConfig(config.one_way_s, config.jitter_s, config.loss)
     to_leader, to_follower = SimLink(link, seed=config.seed + 1), SimLink(link, seed=config.seed + 2)
@@ -161,7 +164,8 @@ def run_lab(config: LabConfig, scenario: PegTransfer | None = None,
                 state = replace(device.read(), grip=scenario.grip(t))
                 force, motion = leader.step(t, state)
                 device.command(force)
-                to_follower.send(t, "motion", motion)
+                if motion is not None:  # None: inside the motion deadband
+                    to_follower.send(t, "motion", motion)
                 lt.append(t)
                 rendered.append(force)
                 handle.append(device.true_pos_m)
