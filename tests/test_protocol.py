@@ -786,3 +786,19 @@ def test_docs_worked_example_matches_encoder() -> None:
     with contextlib.redirect_stdout(out):
         exec(snippet, {})
     assert out.getvalue().split() == dump.split()
+
+
+def test_docs_rendering_constants_are_the_reference_leaders() -> None:
+    """§6b gives a client the leader's own constants; they must be the code's defaults."""
+    from shared.motion import MotionConfig
+    from shared.nima import RenderConfig
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    section = text.split("### 6b.", 1)[1].split("## Worked example", 1)[0]
+    r = RenderConfig()
+    for phrase in (f"‖f‖ ≤ {r.max_force_n:g} N", f"{r.max_rise_n_s:g} N/s · Δt", f"{r.max_fall_n_s:g} N/s · Δt",
+                   f"(age − {r.stale_s:g} s) / {r.fade_s:g} s", f"over {r.blend_s * 1e3:g} ms",
+                   f"f_c = {MotionConfig().diff_cutoff_hz:g} Hz",
+                   f"(‖v‖ − {r.velocity_gate_on_m_s * 1e3:g} mm/s) / ({(r.velocity_gate_full_m_s - r.velocity_gate_on_m_s) * 1e3:g} mm/s)"):
+        assert phrase in section, phrase
+    assert r.gate.value == "presence" and "presence gate (the default)" in section
