@@ -153,7 +153,8 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
     leader_subscriber = session.liveliness().declare_subscriber(keys.alive(config.arm, "leader"), leader.on_sample, history=True)
     publishers = {kind: session.declare_publisher(key, **REAL_TIME) for kind, key in
                   (("impedance", keys.impedance(config.arm)), ("force", keys.force(config.arm)))}
-    status_pub = session.declare_publisher(keys.status(config.arm, "follower"))
+    status_key = keys.status(config.arm, "follower")
+    status_pub = session.declare_publisher(status_key)
     meter = RateMeter()
     next_status, status_seq, histogram = 0.0, 0, [0] * 5
     sent = {kind: [0, 0] for kind in publishers}
@@ -189,8 +190,10 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
                 next_status = t + 0.5
                 meter.set_total("loop", clock.ticks, 0)
                 state = "estop" if pipeline.estopped else "holding" if pipeline.requested_target(rig.t_s) is None else "ok"
-                status_pub.put(status_message(status_seq, time.time_ns(), "follower", state, meter.rates(t), histogram,
-                                              pipeline.motion_filter.dropped_out_of_order, pipeline.motion_filter.invalid))
+                status = status_message(status_seq, time.time_ns(), "follower", state, meter.rates(t), histogram,
+                                        pipeline.motion_filter.dropped_out_of_order, pipeline.motion_filter.invalid)
+                status_pub.put(status)
+                rec.sent(time.monotonic(), status_key, status)
                 status_seq += 1
             # A paced rig's step waits for the sensor: one sample per pass keeps commands fresh.
             due = samples + 1 if rig.paced else int(t * rig.rate_hz)

@@ -88,7 +88,8 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     presence = Presence()
     subs.append(session.liveliness().declare_subscriber(keys.alive(config.arm, "follower"), presence.on_sample, history=True))
     publisher = session.declare_publisher(keys.motion(config.arm), **REAL_TIME)
-    status_pub = session.declare_publisher(keys.status(config.arm, "leader"))
+    status_key = keys.status(config.arm, "leader")
+    status_pub = session.declare_publisher(status_key)
     meter = RateMeter()
     next_status, status_seq = 0.0, 0
     token = session.liveliness().declare_token(keys.alive(config.arm, "leader"))
@@ -158,10 +159,12 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
                 meter.set_total("force_in", force.received, force.bytes)
                 meter.set_total("loop", clock.ticks, 0)
                 fresh = pipeline.model is not None or method is FeedbackMethod.DFR
-                status_pub.put(status_message(status_seq, time.time_ns(), "leader", "estop" if pipeline.estopped else "ok" if fresh and presence.alive.is_set() else "stale",
-                                              meter.rates(t), pipeline.order_histogram,
-                                              dropped=pipeline.impedance_filter.dropped_out_of_order + pipeline.force_filter.dropped_out_of_order,
-                                              invalid=pipeline.impedance_filter.invalid + pipeline.force_filter.invalid))
+                status = status_message(status_seq, time.time_ns(), "leader", "estop" if pipeline.estopped else "ok" if fresh and presence.alive.is_set() else "stale",
+                                        meter.rates(t), pipeline.order_histogram,
+                                        dropped=pipeline.impedance_filter.dropped_out_of_order + pipeline.force_filter.dropped_out_of_order,
+                                        invalid=pipeline.impedance_filter.invalid + pipeline.force_filter.invalid)
+                status_pub.put(status)
+                rec.sent(now, status_key, status)
                 status_seq += 1
             if config.record:
                 rec_t.append(time.monotonic())
