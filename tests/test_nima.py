@@ -479,10 +479,10 @@ def test_a_new_long_memory_law_takes_over_without_a_step() -> None:
 
 
 def test_the_batch_window_force_is_the_one_the_leader_renders() -> None:
-    """``window_force_batch`` (the change rule's probes) and ``evaluate_window`` (the 1 kHz
+    """``window_force_batch`` (the change rule's probes) and ``evaluate_layers`` (the 1 kHz
     tick) are two codings of one polynomial: orders 1–5, inside the support and clamped."""
     from shared.nima import AxisModel, ImpedanceModel
-    from shared.nima.model import evaluate_window, window_force_batch
+    from shared.nima.model import evaluate_layers, window_force_batch
 
     rng = np.random.default_rng(4)
     for orders in [(1, 1, 1), (2, 3, 5), (5, 4, 1)]:
@@ -491,5 +491,5 @@ def test_the_batch_window_force_is_the_one_the_leader_renders() -> None:
         model = ImpedanceModel(axes=axes)
         bases = rng.normal(0, 0.01, (100, 3, 3))
         batch = window_force_batch(model, bases)
-        assert np.allclose(batch, [evaluate_window(model, b) for b in bases], atol=1e-12)
+        assert np.allclose(batch, [evaluate_layers(model, b)[0] for b in bases], atol=1e-12)
         assert np.any(batch == [a.force_hi_n for a in axes]) or np.any(batch == [a.force_lo_n for a in axes])

@@ -15,6 +15,7 @@ from shared.nima.model import ImpedanceModel, window_force_batch
 _LAW_POINTS_PER_AXIS = 5
 """Probe positions per axis across a law's knots (5³ points, each at three velocities)."""
 
+
 def _support_probes(model: ImpedanceModel) -> np.ndarray:
     """27 bases on each axis' support box (low, zero, high of each quantity), shared by the
     axes: (27, 3 quantities, 3 axes)."""
@@ -59,10 +60,8 @@ def _laws_differ(new: ImpedanceModel, old: ImpedanceModel, jnd_fraction: float, 
 def _law_probes(law: MemoryLaw, model: ImpedanceModel) -> tuple[np.ndarray, np.ndarray]:
     """Positions on a grid over the law's knots, each at rest and at the window's lowest and
     highest velocity: where the leader will render this law."""
-    spans = []
-    for j, axis in enumerate(law.axes):
-        lo = law.anchor_m[j] + axis.first_knot_m
-        spans.append(np.linspace(lo, lo + (len(axis.force_n) - 1) * axis.spacing_m, _LAW_POINTS_PER_AXIS))
+    spans = [np.linspace(law.anchor_m[j] + axis.first_knot_m, law.anchor_m[j] + axis.last_knot_m, _LAW_POINTS_PER_AXIS)
+             for j, axis in enumerate(law.axes)]
     grid = np.stack(np.meshgrid(*spans, indexing="ij"), axis=-1).reshape(-1, N_AXES)
     v_lo = np.array([ax.support_lo[1] for ax in model.axes])
     v_hi = np.array([ax.support_hi[1] for ax in model.axes])

@@ -138,6 +138,11 @@ class MemoryAxis:
     indentation when the tool entered away from where the contact was detected."""
     max_stiffness_n_m: float = 3000.0
 
+    @property
+    def last_knot_m(self) -> float:
+        """u of the last knot: the law was fitted on [first_knot_m, last_knot_m]."""
+        return self.first_knot_m + (len(self.force_n) - 1) * self.spacing_m
+
     @staticmethod
     def zero(spacing_m: float = 1e-3) -> "MemoryAxis":
         return MemoryAxis(0.0, spacing_m, (0.0, 0.0), (0.0, 0.0), 0.0, 0.0)
@@ -213,9 +218,7 @@ def place_gate(law: MemoryLaw, u_m) -> float:
     for j, axis in enumerate(law.axes):
         if j == law.normal_axis:
             continue
-        lo = axis.first_knot_m
-        hi = lo + (len(axis.force_n) - 1) * axis.spacing_m
-        outside = max(lo - u_m[j], u_m[j] - hi, 0.0)
+        outside = max(axis.first_knot_m - u_m[j], u_m[j] - axis.last_knot_m, 0.0)
         gate *= max(1.0 - outside / law.place_m, 0.0)
     return gate
 
@@ -242,9 +245,7 @@ def law_force_batch(law: MemoryLaw, pos_m: np.ndarray, vel_m_s: np.ndarray) -> n
         lateral = np.arange(N_AXES) != law.normal_axis
         for j in np.flatnonzero(lateral):
             axis = law.axes[j]
-            lo = axis.first_knot_m
-            hi = lo + (len(axis.force_n) - 1) * axis.spacing_m
-            outside = np.maximum(np.maximum(lo - u_m[:, j], u_m[:, j] - hi), 0.0)
+            outside = np.maximum(np.maximum(axis.first_knot_m - u_m[:, j], u_m[:, j] - axis.last_knot_m), 0.0)
             gate = gate * np.maximum(1.0 - outside / law.place_m, 0.0)
         out[:, lateral] *= gate[:, None]
     return out

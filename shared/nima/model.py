@@ -99,14 +99,9 @@ def evaluate(model: ImpedanceModel, basis: np.ndarray) -> np.ndarray:
     return np.array(window) + np.array(memory)
 
 
-def evaluate_window(model: ImpedanceModel, basis: np.ndarray) -> list[float]:
-    """The window's force alone, per axis."""
-    return _window_force(model.packed, np.asarray(basis, dtype=float).T.tolist())
-
-
 def window_force_batch(model: ImpedanceModel, bases: np.ndarray) -> np.ndarray:
     """The window's force for many bases at once: (n, 3 quantities, 3 axes) → (n, 3), the same
-    polynomial as ``evaluate_window``."""
+    polynomial as ``evaluate_layers``' window part."""
     bases = np.asarray(bases, dtype=float)
     scale = np.asarray(model.feature_scale, dtype=float)
     out = np.empty((len(bases), N_AXES))
