@@ -58,10 +58,11 @@ class MotionDeadband:
     def should_send(self, t_s: float, pos_m: np.ndarray, vel_m_s: np.ndarray, quat_wxyz: np.ndarray, grip: float,
                     clutch: bool, held: bool) -> bool:
         """Whether this sample goes out; when it does, it becomes the reference of the next."""
-        cfg = self.config
+        if not self.config.enabled:  # off: nothing to compare, nothing to keep
+            return True
         sample = (t_s, np.array(pos_m, dtype=float), np.array(vel_m_s, dtype=float), np.array(quat_wxyz, dtype=float),
                   float(grip), bool(clutch), bool(held))
-        if not cfg.enabled or self._sent is None or self._felt(sample):
+        if self._sent is None or self._felt(sample):
             self._sent = sample
             return True
         self.suppressed += 1

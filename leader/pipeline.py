@@ -60,10 +60,10 @@ class LeaderPipeline:
         self.config = config
         self._stamp_ns = stamp_ns or (lambda t: max(int(round(t * 1e9)), 0))
         self.model_stamp_ns: int | None = None
+        """Sender's stamp of the model in use (for publish → apply latency)."""
         self.deadband = MotionDeadband(config.deadband)
         self.order_histogram = [0] * MAX_ORDER
         """How often each order N = 1 … 5 was in an accepted model, per axis (the status')."""
-        """Sender's stamp of the model in use (for publish → apply latency)."""
         self.renderer = ForceRenderer(config.render)
         self.tracker = MotionTracker(config.motion)
         self.impedance_filter = protocol.SequenceFilter()

@@ -57,6 +57,7 @@ MAX_RATES = 16  # entries in rates_hz
 MAX_NAME_LEN = 64  # UTF-8 bytes in any string, including rates_hz keys
 MAX_KNOTS = 64  # knots per axis of a long-memory law, at least 2
 MAX_KNOT_SPACING_M = 1.0  # knot_spacing_m in (0, MAX]
+MAX_PLACE_M = 1.0  # a long-memory law's place_m in (0, MAX]
 MAX_DAMPING_N_S_M = 1e4  # damping_n_s_m values in [0, MAX]
 MAX_STIFFNESS_N_M = 1e6  # max_stiffness_n_m in (0, MAX]; |cross_n_m| components
 MAX_COUPLING_N_M2 = 1e9  # |coupling_n_m2| components
@@ -345,7 +346,7 @@ class MemoryLaw:
             raise ProtocolError(f"normal_sign: {sign} is not -1 or 1")
         _set(self, "normal_sign", sign)
         _set(self, "contact_n", _real("contact_n", self.contact_n, 0.0, MAX_FORCE_N, lo_open=True))
-        _set(self, "place_m", _real("place_m", self.place_m, 0.0, MAX_KNOT_SPACING_M, lo_open=True))
+        _set(self, "place_m", _real("place_m", self.place_m, 0.0, MAX_PLACE_M, lo_open=True))
         axes = _array("axes", self.axes, 3)
         for i, axis in enumerate(axes):
             if not isinstance(axis, MemoryAxis):
