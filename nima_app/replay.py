@@ -95,7 +95,7 @@ def force_series(session: Session) -> dict[str, dict[str, Series]]:
 
 
 def _message_health(stream: Messages) -> dict:
-    """Payloads that are not msgpack maps with a ``seq``, and seq numbers skipped (messages the
+    """Payloads without a readable message header, and seq numbers skipped (messages the
     link lost, or the sender never sent)."""
     gaps = SeqGaps()
     for payload in stream.data:

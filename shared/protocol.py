@@ -1,15 +1,19 @@
-"""The wire schema: one frozen dataclass per message, msgpack encoding, strict validation.
+"""The wire schema: one frozen dataclass per message, compact msgpack encoding, strict validation.
 
-Every message travels as a msgpack map holding ``"v"`` (``SCHEMA_VERSION``), ``"type"`` (the
-message's tag), ``"seq"``, ``"stamp_ns"`` and the message's own fields, with arrays as msgpack
-arrays of float64. ``docs/protocol.md`` is the full specification; this module is its reference
+Schema version 2. Every message travels as a msgpack **array** — ``[v, type, seq, stamp_ns, …]``
+with ``v`` = ``SCHEMA_VERSION`` and ``type`` a small integer code — whose remaining elements are
+positional; the floats travel in binary blocks of little-endian float32 (values the leader
+computes with) and float16 (clamp ranges and diagnostics, rounded outward so a range only
+grows). ``docs/protocol.md`` is the full specification; this module is its reference
 implementation.
 
 Validation happens in each dataclass's ``__post_init__``, so an instance that exists is a valid
-message: the sender cannot publish a NaN or an out-of-range value, and ``decode`` reuses the same
-checks after verifying the map's shape. The receiver is the last line of defence in front of a
-haptic device and a robot, so anything doubtful is rejected with one exception type,
-``ProtocolError``, which the receive loop counts and drops — it must never crash on the wire.
+message, and it holds exactly the values the wire carries: every float is rounded to its wire
+precision there, so what the follower keeps and what the leader decodes are the same numbers.
+``decode`` reuses the same checks after verifying the array's shape. The receiver is the last
+line of defence in front of a haptic device and a robot, so anything doubtful is rejected with
+one exception type, ``ProtocolError``, which the receive loop counts and drops — it must never
+crash on the wire.
 
 The ranges below are far wider than anything physical (they are not the safety limits, which the
 leader and follower apply themselves); they exist so that every accepted value keeps the downstream
@@ -21,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, ClassVar, TypeVar, overload
 
@@ -32,19 +36,20 @@ from shared import nima
 from shared.nima import memory as nima_memory
 from shared.keys import ROLES
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Bumped on any change a receiver of the previous version could misread; receivers accept only
-their own version, because a silently misinterpreted impedance is worse than no force at all."""
+their own version, because a silently misinterpreted impedance is worse than no force at all.
+Version 1 (msgpack maps of float64) is refused with a one-line error naming it."""
 
 # Value ranges, inclusive unless stated otherwise.
 MAX_POS_M = 10.0  # |pos_m|, |reference_pos_m| components
 MAX_VEL_M_S = 100.0  # |vel_m_s| components
 MAX_FORCE_N = 1000.0  # |force_n|, |force_lo_n|, |force_hi_n|
 MAX_PARAM_N = 1e9  # |params| (newtons per unit scaled feature)
-MAX_SUPPORT = 1e6  # |support_lo|, |support_hi| components (m, m/s, m/s^2)
+MAX_SUPPORT = 65504.0  # |support_lo|, |support_hi| components (m, m/s, m/s^2): the largest float16
 MIN_FEATURE_SCALE = 1e-9  # feature_scale components lie in [MIN, MAX]
 MAX_FEATURE_SCALE = 1e6
-MAX_FIT_RMSE_N = 1e6  # fit_rmse_n in [0, MAX]; a held-out error may exceed the force range
+MAX_FIT_RMSE_N = 65504.0  # fit_rmse_n in [0, MAX]: the largest float16 (the sender caps it there)
 MAX_ORDER = 5  # order in [1, MAX_ORDER]
 QUAT_NORM_TOL = 1e-3  # | |quat_wxyz| - 1 | <= tolerance
 MAX_SEQ = 2**64 - 1  # seq is a uint64
@@ -62,18 +67,19 @@ MAX_DAMPING_N_S_M = 1e4  # damping_n_s_m values in [0, MAX]
 MAX_STIFFNESS_N_M = 1e6  # max_stiffness_n_m in (0, MAX]; |cross_n_m| components
 MAX_COUPLING_N_M2 = 1e9  # |coupling_n_m2| components
 
-MOTION_DEFS = ("increment", "contact_onset")
+MOTION_DEFS = ("increment", "contact_onset")  # on the wire: the index, 0 or 1
 STATES = ("ok", "stale", "holding", "estop", "fault")
 
-# Decoder limits: generous for the largest valid message (about 1 KiB, 15-element arrays, 16-entry
-# maps) yet small enough that hostile input cannot make msgpack allocate or recurse much.
-MAX_MESSAGE_BYTES = 65536
+# Decoder limits: generous for the largest valid message (about 1.7 KiB: a degree-5 model with a
+# 64-knot law on every axis) yet small enough that hostile input cannot make msgpack allocate or
+# recurse much.
+MAX_MESSAGE_BYTES = 4096
 _UNPACK_LIMITS: dict[str, int] = {
     "max_str_len": MAX_NAME_LEN,
-    "max_bin_len": 0,
+    "max_bin_len": 1024,
     "max_ext_len": 0,
-    "max_array_len": 64,
-    "max_map_len": 32,
+    "max_array_len": 16,
+    "max_map_len": MAX_RATES,
 }
 
 
@@ -105,7 +111,31 @@ def _integer(name: str, value: Any, lo: int, hi: int) -> int:
     return value
 
 
-def _real(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False) -> float:
+_F16_INF = np.float16(np.inf)
+
+
+def _round(value: float, precision: str) -> float:
+    """``value`` rounded to what its wire block carries.
+
+    "f32": nearest float32. "f16": nearest float16. "f16-" / "f16+": the float16 at or below /
+    at or above (a range's low / high end rounded outward, so it only grows and still holds 0).
+    """
+    if precision == "f32":
+        return float(np.float32(value))
+    half = np.float16(value)
+    if precision == "f16-" and float(half) > value:
+        half = np.nextafter(half, -_F16_INF)
+    elif precision == "f16+" and float(half) < value:
+        half = np.nextafter(half, _F16_INF)
+    return float(half)
+
+
+def _real(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False, precision: str = "f32") -> float:
+    """A finite float rounded to its wire ``precision`` (see ``_round``), in [lo, hi] or (lo, hi].
+
+    The range is checked on the rounded value against the bounds rounded the same way, so that
+    a value accepted when a message is built is accepted again when it is decoded.
+    """
     if isinstance(value, (bool, np.bool_)) or not isinstance(
         value, (int, float, np.integer, np.floating)
     ):
@@ -116,10 +146,14 @@ def _real(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False)
         raise ProtocolError(f"{name}: {_show(value)} is too large for a float64") from None
     if not math.isfinite(value):
         raise ProtocolError(f"{name}: non-finite value {value}")
-    if value < lo or value > hi or (lo_open and value == lo):
+    with np.errstate(over="ignore"):
+        rounded = _round(value, precision)
+        nearest = precision.rstrip("+-")
+        lo_w, hi_w = _round(lo, nearest), _round(hi, nearest)
+    if not (lo_w <= rounded <= hi_w) or (lo_open and rounded == lo_w):
         interval = f"({lo}, {hi}]" if lo_open else f"[{lo}, {hi}]"
-        raise ProtocolError(f"{name}: {value} outside {interval}")
-    return value
+        raise ProtocolError(f"{name}: {value if math.isinf(rounded) else rounded} outside {interval}")
+    return rounded
 
 
 def _array(name: str, value: Any, length: int) -> Sequence[Any]:
@@ -136,20 +170,20 @@ def _array(name: str, value: Any, length: int) -> Sequence[Any]:
     return value
 
 
-def _vector(name: str, value: Any, length: int, bound: float) -> tuple[float, ...]:
-    """A tuple of ``length`` Python floats, each finite and within ``[-bound, bound]``."""
+def _vector(name: str, value: Any, length: int, bound: float, precision: str = "f32") -> tuple[float, ...]:
+    """A tuple of ``length`` Python floats, each finite, within ``[-bound, bound]`` and rounded."""
     items = _array(name, value, length)
-    return tuple(_real(f"{name}[{i}]", x, -bound, bound) for i, x in enumerate(items))
+    return tuple(_real(f"{name}[{i}]", x, -bound, bound, precision=precision) for i, x in enumerate(items))
 
 
-def _knot_vector(name: str, value: Any, lo: float, hi: float) -> tuple[float, ...]:
-    """A tuple of 2…``MAX_KNOTS`` finite floats in [lo, hi]."""
+def _knot_vector(name: str, value: Any, lo: float, hi: float, precision: str = "f32") -> tuple[float, ...]:
+    """A tuple of 2…``MAX_KNOTS`` finite floats in [lo, hi], rounded."""
     if isinstance(value, (list, tuple, np.ndarray)) and 2 <= len(value) <= MAX_KNOTS:
         items = _array(name, value, len(value))
     else:
         size = len(value) if isinstance(value, (list, tuple, np.ndarray)) else type(value).__name__
         raise ProtocolError(f"{name}: expected an array of 2 to {MAX_KNOTS} knots, got {size}")
-    return tuple(_real(f"{name}[{i}]", x, lo, hi) for i, x in enumerate(items))
+    return tuple(_real(f"{name}[{i}]", x, lo, hi, precision=precision) for i, x in enumerate(items))
 
 
 def _flag(name: str, value: Any) -> bool:
@@ -191,12 +225,6 @@ class Message:
     def __post_init__(self) -> None:
         _set(self, "seq", _integer("seq", self.seq, 0, MAX_SEQ))
         _set(self, "stamp_ns", _integer("stamp_ns", self.stamp_ns, 0, MAX_STAMP_NS))
-
-    @classmethod
-    def _from_wire(cls, body: dict[str, Any]) -> Message:
-        """Build from a decoded map whose keys are exactly this class's fields."""
-        return cls(**body)
-
 
 @dataclass(frozen=True, kw_only=True)
 class MotionMsg(Message):
@@ -254,18 +282,23 @@ class AxisModel:
         order = _integer("order", self.order, 1, MAX_ORDER)
         _set(self, "order", order)
         _set(self, "params", _vector("params", self.params, 3 * order, MAX_PARAM_N))
-        lo = _vector("support_lo", self.support_lo, 3, MAX_SUPPORT)
-        hi = _vector("support_hi", self.support_hi, 3, MAX_SUPPORT)
+        lo = _vector("support_lo", self.support_lo, 3, MAX_SUPPORT, "f16-")
+        hi = _vector("support_hi", self.support_hi, 3, MAX_SUPPORT, "f16+")
         for j, (a, b) in enumerate(zip(lo, hi)):
             _check_range_holds_zero(f"support_lo[{j}]", f"support_hi[{j}]", a, b)
         _set(self, "support_lo", lo)
         _set(self, "support_hi", hi)
-        force_lo = _real("force_lo_n", self.force_lo_n, -MAX_FORCE_N, MAX_FORCE_N)
-        force_hi = _real("force_hi_n", self.force_hi_n, -MAX_FORCE_N, MAX_FORCE_N)
-        _check_range_holds_zero("force_lo_n", "force_hi_n", force_lo, force_hi)
-        _set(self, "force_lo_n", force_lo)
-        _set(self, "force_hi_n", force_hi)
-        _set(self, "fit_rmse_n", _real("fit_rmse_n", self.fit_rmse_n, 0.0, MAX_FIT_RMSE_N))
+        _set_force_range(self)
+        _set(self, "fit_rmse_n", _real("fit_rmse_n", self.fit_rmse_n, 0.0, MAX_FIT_RMSE_N, precision="f16"))
+
+
+def _set_force_range(obj: AxisModel | MemoryAxis) -> None:
+    """Check and round ``force_lo_n``/``force_hi_n``: float16, outward, a range holding 0."""
+    force_lo = _real("force_lo_n", obj.force_lo_n, -MAX_FORCE_N, MAX_FORCE_N, precision="f16-")
+    force_hi = _real("force_hi_n", obj.force_hi_n, -MAX_FORCE_N, MAX_FORCE_N, precision="f16+")
+    _check_range_holds_zero("force_lo_n", "force_hi_n", force_lo, force_hi)
+    _set(obj, "force_lo_n", force_lo)
+    _set(obj, "force_hi_n", force_hi)
 
 
 def _check_range_holds_zero(lo_name: str, hi_name: str, lo: float, hi: float) -> None:
@@ -302,16 +335,12 @@ class MemoryAxis:
         _set(self, "first_knot_m", _real("first_knot_m", self.first_knot_m, -MAX_POS_M, MAX_POS_M))
         _set(self, "knot_spacing_m", _real("knot_spacing_m", self.knot_spacing_m, 0.0, MAX_KNOT_SPACING_M, lo_open=True))
         force = _knot_vector("force_n", self.force_n, -MAX_FORCE_N, MAX_FORCE_N)
-        damping = _knot_vector("damping_n_s_m", self.damping_n_s_m, 0.0, MAX_DAMPING_N_S_M)
+        damping = _knot_vector("damping_n_s_m", self.damping_n_s_m, 0.0, MAX_DAMPING_N_S_M, "f16")
         if len(damping) != len(force):
             raise ProtocolError(f"damping_n_s_m: {len(damping)} knots, force_n has {len(force)}")
         _set(self, "force_n", force)
         _set(self, "damping_n_s_m", damping)
-        force_lo = _real("force_lo_n", self.force_lo_n, -MAX_FORCE_N, MAX_FORCE_N)
-        force_hi = _real("force_hi_n", self.force_hi_n, -MAX_FORCE_N, MAX_FORCE_N)
-        _check_range_holds_zero("force_lo_n", "force_hi_n", force_lo, force_hi)
-        _set(self, "force_lo_n", force_lo)
-        _set(self, "force_hi_n", force_hi)
+        _set_force_range(self)
         _set(self, "coupling_n_m2", _vector("coupling_n_m2", self.coupling_n_m2, 3, MAX_COUPLING_N_M2))
         _set(self, "cross_n_m", _vector("cross_n_m", self.cross_n_m, 3, MAX_STIFFNESS_N_M))
         _set(self, "max_stiffness_n_m", _real("max_stiffness_n_m", self.max_stiffness_n_m, 0.0, MAX_STIFFNESS_N_M, lo_open=True))
@@ -354,24 +383,6 @@ class MemoryLaw:
         _set(self, "axes", tuple(axes))
 
 
-def _memory_from_wire(obj: Any) -> MemoryLaw:
-    _check_keys(MemoryLaw, obj, "memory")
-    axes = obj["axes"]
-    if isinstance(axes, list):
-        decoded = []
-        for i, a in enumerate(axes):
-            _check_keys(MemoryAxis, a, f"memory.axes[{i}]")
-            try:
-                decoded.append(MemoryAxis(**a))
-            except ProtocolError as exc:
-                raise ProtocolError(f"memory.axes[{i}].{exc}") from None
-        axes = tuple(decoded)
-    try:
-        return MemoryLaw(**{**obj, "axes": axes})
-    except ProtocolError as exc:
-        raise ProtocolError(f"memory.{exc}") from None
-
-
 @dataclass(frozen=True, kw_only=True)
 class ImpedanceMsg(Message):
     """Follower -> leader at ~100 Hz: the identified model, one ``AxisModel`` per axis x, y, z.
@@ -384,7 +395,6 @@ class ImpedanceMsg(Message):
     """
 
     TYPE: ClassVar[str] = "impedance"
-    OPTIONAL: ClassVar[tuple[str, ...]] = ("memory",)
 
     window_end_ns: int
     window_s: float
@@ -403,7 +413,7 @@ class ImpedanceMsg(Message):
         super().__post_init__()
         if self.memory is not None and not isinstance(self.memory, MemoryLaw):
             raise ProtocolError(f"memory: expected a MemoryLaw or nil, got {type(self.memory).__name__}")
-        _set(self, "window_end_ns", _integer("window_end_ns", self.window_end_ns, 0, MAX_STAMP_NS))
+        _set(self, "window_end_ns", _integer("window_end_ns", self.window_end_ns, 0, self.stamp_ns))
         _set(self, "window_s", _real("window_s", self.window_s, 0.0, MAX_WINDOW_S, lo_open=True))
         _set(self, "motion_def", _choice("motion_def", self.motion_def, MOTION_DEFS))
         if self.memory is not None and self.motion_def != "contact_onset":
@@ -425,25 +435,6 @@ class ImpedanceMsg(Message):
             if not isinstance(axis, AxisModel):
                 raise ProtocolError(f"axes[{i}]: expected an AxisModel, got {type(axis).__name__}")
         _set(self, "axes", tuple(axes))
-
-    @classmethod
-    def _from_wire(cls, body: dict[str, Any]) -> ImpedanceMsg:
-        axes = body["axes"]
-        if isinstance(axes, list):  # anything else is reported by __post_init__
-            decoded = tuple(_axis_from_wire(a, f"axes[{i}]") for i, a in enumerate(axes))
-            body = {**body, "axes": decoded}
-        if "memory" in body:  # present only with a law; nil is not a value it may take
-            body = {**body, "memory": _memory_from_wire(body["memory"])}
-        return cls(**body)
-
-
-def _axis_from_wire(obj: Any, where: str) -> AxisModel:
-    _check_keys(AxisModel, obj, where)
-    try:
-        return AxisModel(**obj)
-    except ProtocolError as exc:
-        raise ProtocolError(f"{where}.{exc}") from None
-
 
 @dataclass(frozen=True, kw_only=True)
 class ForceMsg(Message):
@@ -524,69 +515,151 @@ def _rates(value: Any) -> Mapping[str, float]:
 MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
     {cls.TYPE: cls for cls in (MotionMsg, ImpedanceMsg, ForceMsg, StatusMsg)}
 )
-"""Wire type tag -> message class."""
+"""Type name -> message class."""
+
+TYPE_CODES: Mapping[str, int] = MappingProxyType({"motion": 1, "impedance": 2, "force": 3, "status": 4})
+"""Type name -> the integer that stands for it in a message's second element."""
+_CLASS_OF_CODE: Mapping[int, type[Message]] = MappingProxyType({TYPE_CODES[t]: c for t, c in MESSAGE_TYPES.items()})
 
 M = TypeVar("M", bound=Message)
+
+
+# --- the wire layout ------------------------------------------------------------------------------
+#
+# Each message is a msgpack array: the header [v, type, seq, stamp_ns], then the elements below.
+# A block is a msgpack bin of little-endian floats, the fields in the order listed, each of the
+# length given (scalars are 1); the layouts are data so that the encoder, the decoder and the
+# tests read the same table, and docs/protocol.md §4 is checked against it.
+
+Layout = tuple[tuple[str, int], ...]
+
+MOTION_ELEMENTS = ("kinematics", "clutch", "held")
+MOTION_KINEMATICS: Layout = (("pos_m", 3), ("vel_m_s", 3), ("quat_wxyz", 4), ("grip", 1))  # float32
+FORCE_ELEMENTS = ("force_n",)
+FORCE_BLOCK: Layout = (("force_n", 3),)  # float32
+IMPEDANCE_ELEMENTS = ("window_age_ns", "motion_def", "orders", "model_f32", "model_f16")  # then "memory", optional
+MODEL_F32: Layout = (("window_s", 1), ("increment_s", 1), ("reference_pos_m", 3), ("feature_scale", 3))  # then each axis'
+
+
+def axis_f32(order: int) -> Layout:
+    """An axis' float32 fields in ``model_f32``, after ``MODEL_F32``, axes x, y, z in turn."""
+    return (("params", 3 * order),)
+
+
+AXIS_F16: Layout = (("support_lo", 3), ("support_hi", 3), ("force_lo_n", 1), ("force_hi_n", 1), ("fit_rmse_n", 1))
+"""An axis' float16 fields in ``model_f16``, axes x, y, z in turn."""
+MEMORY_ELEMENTS = ("in_contact", "normal_axis", "normal_sign", "knots", "law_f32", "law_f16")
+LAW_F32: Layout = (("anchor_m", 3), ("contact_n", 1), ("place_m", 1))  # then each axis'
+
+
+def law_axis_f32(knots: int) -> Layout:
+    """A long-memory axis' float32 fields in ``law_f32``, after ``LAW_F32``, axes x, y, z in turn."""
+    return (("first_knot_m", 1), ("knot_spacing_m", 1), ("max_stiffness_n_m", 1), ("coupling_n_m2", 3),
+            ("cross_n_m", 3), ("force_n", knots))
+
+
+def law_axis_f16(knots: int) -> Layout:
+    """A long-memory axis' float16 fields in ``law_f16``, axes x, y, z in turn."""
+    return (("force_lo_n", 1), ("force_hi_n", 1), ("damping_n_s_m", knots))
+
+
+STATUS_ELEMENTS = ("role", "state", "rates_hz", "order_histogram", "dropped", "invalid")
+HEADER = ("v", "type", "seq", "stamp_ns")
+ELEMENTS: Mapping[str, tuple[str, ...]] = MappingProxyType({
+    "motion": MOTION_ELEMENTS, "impedance": IMPEDANCE_ELEMENTS, "force": FORCE_ELEMENTS, "status": STATUS_ELEMENTS})
+"""Type name -> the names of the elements after the header (impedance may add "memory")."""
+
+_DTYPES = {"f32": np.dtype("<f4"), "f16": np.dtype("<f2")}
+
+
+def _size(layout: Layout) -> int:
+    return sum(n for _, n in layout)
+
+
+def _pack_block(values: Sequence[float], dtype: str) -> bytes:
+    return np.asarray(values, dtype=_DTYPES[dtype]).tobytes()
+
+
+def _flat(obj: Any, layout: Layout) -> list[float]:
+    out: list[float] = []
+    for name, n in layout:
+        value = getattr(obj, name)
+        out.extend(value if isinstance(value, tuple) else (value,))
+    return out
+
+
+def _unpack_block(name: str, data: Any, dtype: str, count: int, what: str) -> list[float]:
+    if not isinstance(data, bytes):
+        raise ProtocolError(f"{name}: expected bin, got {type(data).__name__}")
+    size = _DTYPES[dtype].itemsize
+    if len(data) != count * size:
+        raise ProtocolError(f"{name}: expected {count * size} bytes ({count} {dtype} for {what}), got {len(data)}")
+    return np.frombuffer(data, dtype=_DTYPES[dtype]).astype(np.float64).tolist()
+
+
+def _fields(values: list[float], start: int, layout: Layout) -> tuple[dict[str, Any], int]:
+    """The fields of ``layout`` read from ``values`` at ``start``: scalars alone, vectors as lists."""
+    out: dict[str, Any] = {}
+    for name, n in layout:
+        out[name] = values[start] if n == 1 and name not in _VECTOR_FIELDS else values[start:start + n]
+        start += n
+    return out, start
+
+
+_VECTOR_FIELDS = frozenset({"params", "force_n", "damping_n_s_m"})
+"""Fields that are arrays even when a layout gives them one element (never, today, but a ForceMsg's
+``force_n`` and a law's knots are arrays by type, not by count)."""
+
+
+def _counts(name: str, value: Any, lo: int, hi: int) -> tuple[int, int, int]:
+    items = _array(name, value, 3)
+    return tuple(_integer(f"{name}[{i}]", n, lo, hi) for i, n in enumerate(items))  # type: ignore[return-value]
 
 
 # --- encoding and decoding ------------------------------------------------------------------------
 
 
-def _to_wire(value: Any) -> Any:
-    if isinstance(value, (AxisModel, MemoryAxis, MemoryLaw)):
-        return {f.name: _to_wire(getattr(value, f.name)) for f in fields(value)}
-    if isinstance(value, tuple):
-        return [_to_wire(v) for v in value]
-    if isinstance(value, MappingProxyType):
-        return dict(value)
-    return value
+def _body(msg: Message) -> list[Any]:
+    if isinstance(msg, MotionMsg):
+        return [_pack_block(_flat(msg, MOTION_KINEMATICS), "f32"), msg.clutch, msg.held]
+    if isinstance(msg, ForceMsg):
+        return [_pack_block(msg.force_n, "f32")]
+    if isinstance(msg, StatusMsg):
+        return [msg.role, msg.state, dict(msg.rates_hz), list(msg.order_histogram), msg.dropped, msg.invalid]
+    assert isinstance(msg, ImpedanceMsg)
+    f32 = _flat(msg, MODEL_F32)
+    f16: list[float] = []
+    for axis in msg.axes:
+        f32 += _flat(axis, axis_f32(axis.order))
+        f16 += _flat(axis, AXIS_F16)
+    body: list[Any] = [msg.stamp_ns - msg.window_end_ns, MOTION_DEFS.index(msg.motion_def),
+                       [a.order for a in msg.axes], _pack_block(f32, "f32"), _pack_block(f16, "f16")]
+    if msg.memory is not None:
+        law = msg.memory
+        law32, law16 = _flat(law, LAW_F32), []
+        for axis in law.axes:
+            law32 += _flat(axis, law_axis_f32(len(axis.force_n)))
+            law16 += _flat(axis, law_axis_f16(len(axis.force_n)))
+        body.append([law.in_contact, law.normal_axis, int(law.normal_sign), [len(a.force_n) for a in law.axes],
+                     _pack_block(law32, "f32"), _pack_block(law16, "f16")])
+    return body
 
 
 def encode(msg: Message) -> bytes:
-    """Serialise a message to its msgpack map.
+    """Serialise a message to its msgpack array.
 
-    The instance was validated when it was built (and is frozen), so what is encoded is valid;
-    floats are always packed as float64.
+    The instance was validated when it was built (and is frozen), and its floats already hold
+    their wire precision, so what is encoded is valid and decodes to an equal message.
     """
     cls = type(msg)
     if MESSAGE_TYPES.get(getattr(cls, "TYPE", "")) is not cls:
         raise TypeError(f"not a wire message: {cls.__name__}")
-    wire: dict[str, Any] = {"v": SCHEMA_VERSION, "type": cls.TYPE}
-    for f in fields(msg):
-        value = getattr(msg, f.name)
-        if value is None and f.name in getattr(cls, "OPTIONAL", ()):
-            continue  # an optional field a message does not carry is left out, not sent as nil
-        wire[f.name] = _to_wire(value)
-    return msgpack.packb(wire, use_bin_type=True)
+    wire = [SCHEMA_VERSION, TYPE_CODES[cls.TYPE], msg.seq, msg.stamp_ns, *_body(msg)]
+    # Status rates are the only floats outside a block; they are float32 already.
+    return msgpack.packb(wire, use_bin_type=True, use_single_float=True)
 
 
-def _check_keys(cls: type, obj: Any, where: str) -> None:
-    """Require ``obj`` to be a map holding exactly the fields of dataclass ``cls``."""
-    if not isinstance(obj, dict):
-        raise ProtocolError(f"{where or 'message'}: expected a map, got {type(obj).__name__}")
-    names = [f.name for f in fields(cls)]
-    optional = getattr(cls, "OPTIONAL", ())
-    for name in names:
-        if name not in obj and name not in optional:
-            raise ProtocolError(f"{_at(where, name)}: missing field")
-    for key in obj:
-        if key not in names:
-            raise ProtocolError(f"{_at(where, _show(key))}: unknown field")
-
-
-@overload
-def decode(data: bytes, expected_type: type[M]) -> M: ...
-@overload
-def decode(data: bytes, expected_type: None = None) -> Message: ...
-def decode(data: bytes, expected_type: type[Message] | None = None) -> Message:
-    """Parse and validate one payload; raise ``ProtocolError`` and nothing else for bad input.
-
-    With ``expected_type`` a message of another type is rejected too, which is what a subscriber
-    on a single-type key wants. The version is checked before anything else so that a future
-    schema with different fields is reported as a version mismatch, not as field errors.
-    """
-    if expected_type is not None and expected_type not in MESSAGE_TYPES.values():
-        raise TypeError(f"expected_type must be a message class, got {expected_type!r}")
+def _unpack(data: Any) -> list[Any]:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ProtocolError(f"payload: expected bytes, got {type(data).__name__}")
     data = bytes(data)
@@ -599,24 +672,122 @@ def decode(data: bytes, expected_type: type[Message] | None = None) -> Message:
     except Exception as exc:
         reason = str(exc) or type(exc).__name__
         raise ProtocolError(f"payload: not msgpack within limits ({reason})") from exc
-    if not isinstance(obj, dict):
-        raise ProtocolError(f"message: expected a map, got {type(obj).__name__}")
-    if "v" not in obj:
+    if isinstance(obj, dict) and obj.get("v") == 1:
+        raise ProtocolError(f"v: schema version 1 (a msgpack map) is not {SCHEMA_VERSION}; "
+                            "the sender runs an older release and must be upgraded")
+    if not isinstance(obj, list):
+        raise ProtocolError(f"message: expected an array, got {type(obj).__name__}")
+    if not obj:
         raise ProtocolError("v: missing schema version")
-    version = obj["v"]
+    version = obj[0]
     if type(version) is not int or version != SCHEMA_VERSION:
         raise ProtocolError(f"v: schema version {_show(version)} is not {SCHEMA_VERSION}")
-    if "type" not in obj:
+    return obj
+
+
+def _message_class(obj: list[Any], expected_type: type[Message] | None) -> type[Message]:
+    if len(obj) < 2:
         raise ProtocolError("type: missing message type")
-    tag = obj["type"]
-    cls = MESSAGE_TYPES.get(tag) if isinstance(tag, str) else None
+    code = obj[1]
+    cls = _CLASS_OF_CODE.get(code) if type(code) is int else None
     if cls is None:
-        raise ProtocolError(f"type: unknown message type {_show(tag)}")
+        raise ProtocolError(f"type: unknown message type {_show(code)}")
     if expected_type is not None and cls is not expected_type:
-        raise ProtocolError(f"type: got {tag!r}, expected {expected_type.TYPE!r}")
-    body = {key: value for key, value in obj.items() if key not in ("v", "type")}
-    _check_keys(cls, body, "")
-    return cls._from_wire(body)
+        raise ProtocolError(f"type: got {cls.TYPE!r}, expected {expected_type.TYPE!r}")
+    return cls
+
+
+def peek(data: Any) -> tuple[str, int]:
+    """A payload's type name and ``seq`` from its header alone (``ProtocolError`` if unreadable):
+    for link accounting, which counts every message, valid or not."""
+    obj = _unpack(data)
+    cls = _message_class(obj, None)
+    if len(obj) < 3:
+        raise ProtocolError("seq: missing")
+    return cls.TYPE, _integer("seq", obj[2], 0, MAX_SEQ)
+
+
+def _prefixed(where: str, build: Any, **kwargs: Any) -> Any:
+    try:
+        return build(**kwargs)
+    except ProtocolError as exc:
+        raise ProtocolError(f"{where}.{exc}") from None
+
+
+def _impedance_from_wire(head: dict[str, Any], elements: list[Any]) -> ImpedanceMsg:
+    age, motion_def, orders, model_f32, model_f16, *rest = elements
+    age = _integer("window_age_ns", age, 0, head["stamp_ns"])
+    motion_def = MOTION_DEFS[_integer("motion_def", motion_def, 0, len(MOTION_DEFS) - 1)]
+    orders = _counts("orders", orders, 1, MAX_ORDER)
+    layout32 = MODEL_F32 + sum((axis_f32(n) for n in orders), ())
+    what = f"orders {list(orders)}"
+    f32 = _unpack_block("model_f32", model_f32, "f32", _size(layout32), what)
+    f16 = _unpack_block("model_f16", model_f16, "f16", 3 * _size(AXIS_F16), what)
+    fields32, at32 = _fields(f32, 0, MODEL_F32)
+    axes, at16 = [], 0
+    for i, order in enumerate(orders):
+        params, at32 = _fields(f32, at32, axis_f32(order))
+        ranges, at16 = _fields(f16, at16, AXIS_F16)
+        axes.append(_prefixed(f"axes[{i}]", AxisModel, order=order, **params, **ranges))
+    memory = _memory_from_wire(rest[0]) if rest else None
+    return ImpedanceMsg(**head, window_end_ns=head["stamp_ns"] - age, motion_def=motion_def, **fields32,
+                        axes=tuple(axes), memory=memory)
+
+
+def _memory_from_wire(obj: Any) -> MemoryLaw:
+    if not isinstance(obj, list):
+        raise ProtocolError(f"memory: expected an array, got {type(obj).__name__}")
+    if len(obj) != len(MEMORY_ELEMENTS):
+        raise ProtocolError(f"memory: expected {len(MEMORY_ELEMENTS)} elements, got {len(obj)}")
+    in_contact, normal_axis, normal_sign, knots, law_f32, law_f16 = obj
+    knots = _counts("memory.knots", knots, 2, MAX_KNOTS)
+    what = f"knots {list(knots)}"
+    layout32 = LAW_F32 + sum((law_axis_f32(k) for k in knots), ())
+    layout16 = sum((law_axis_f16(k) for k in knots), ())
+    f32 = _unpack_block("memory.law_f32", law_f32, "f32", _size(layout32), what)
+    f16 = _unpack_block("memory.law_f16", law_f16, "f16", _size(layout16), what)
+    head, at32 = _fields(f32, 0, LAW_F32)
+    axes, at16 = [], 0
+    for i, k in enumerate(knots):
+        part32, at32 = _fields(f32, at32, law_axis_f32(k))
+        part16, at16 = _fields(f16, at16, law_axis_f16(k))
+        axes.append(_prefixed(f"memory.axes[{i}]", MemoryAxis, **part32, **part16))
+    sign = _integer("memory.normal_sign", normal_sign, -1, 1)
+    return _prefixed("memory", MemoryLaw, in_contact=in_contact, normal_axis=normal_axis, normal_sign=float(sign),
+                     axes=tuple(axes), **head)
+
+
+@overload
+def decode(data: bytes, expected_type: type[M]) -> M: ...
+@overload
+def decode(data: bytes, expected_type: None = None) -> Message: ...
+def decode(data: bytes, expected_type: type[Message] | None = None) -> Message:
+    """Parse and validate one payload; raise ``ProtocolError`` and nothing else for bad input.
+
+    With ``expected_type`` a message of another type is rejected too, which is what a subscriber
+    on a single-type key wants. The version is checked before anything else so that another
+    schema is reported as a version mismatch, not as field errors.
+    """
+    if expected_type is not None and expected_type not in MESSAGE_TYPES.values():
+        raise TypeError(f"expected_type must be a message class, got {expected_type!r}")
+    obj = _unpack(data)
+    cls = _message_class(obj, expected_type)
+    names = HEADER + ELEMENTS[cls.TYPE]
+    allowed = (len(names), len(names) + 1) if cls is ImpedanceMsg else (len(names),)
+    if len(obj) not in allowed:
+        raise ProtocolError(f"message: a {cls.TYPE!r} message has {' or '.join(map(str, allowed))} elements, got {len(obj)}")
+    head = {"seq": obj[2], "stamp_ns": obj[3]}
+    elements = obj[len(HEADER):]
+    if cls is MotionMsg:
+        kinematics = _unpack_block("kinematics", elements[0], "f32", _size(MOTION_KINEMATICS), "a motion")
+        fields32, _ = _fields(kinematics, 0, MOTION_KINEMATICS)
+        return MotionMsg(**head, **fields32, clutch=elements[1], held=elements[2])
+    if cls is ForceMsg:
+        return ForceMsg(**head, force_n=_unpack_block("force_n", elements[0], "f32", 3, "a force"))
+    if cls is StatusMsg:
+        return StatusMsg(**head, **dict(zip(STATUS_ELEMENTS, elements)))
+    header = Message(**head)  # the header's own checks first: the window's age is bounded by the stamp
+    return _impedance_from_wire({"seq": header.seq, "stamp_ns": header.stamp_ns}, elements)
 
 
 class SequenceFilter:
@@ -675,7 +846,11 @@ class SequenceFilter:
 
 
 def impedance_msg(model: nima.ImpedanceModel, seq: int, stamp_ns: int, window_end_ns: int) -> ImpedanceMsg:
-    """The wire form of an identified model (raises ProtocolError if it is not sendable)."""
+    """The wire form of an identified model (raises ProtocolError if it is not sendable).
+
+    Its floats are rounded to the wire's precision. A support beyond the float16 range is
+    narrowed to it (a narrower clamp renders less, never more) and a fit error capped; both are
+    far beyond anything a tool and tissue produce."""
     return ImpedanceMsg(
         seq=seq,
         stamp_ns=stamp_ns,
@@ -686,8 +861,9 @@ def impedance_msg(model: nima.ImpedanceModel, seq: int, stamp_ns: int, window_en
         reference_pos_m=model.reference_pos_m,
         feature_scale=model.feature_scale,
         axes=tuple(
-            AxisModel(order=a.order, params=a.params, support_lo=a.support_lo, support_hi=a.support_hi,
-                      force_lo_n=a.force_lo_n, force_hi_n=a.force_hi_n, fit_rmse_n=a.fit_rmse_n)
+            AxisModel(order=a.order, params=a.params, support_lo=np.maximum(a.support_lo, -MAX_SUPPORT),
+                      support_hi=np.minimum(a.support_hi, MAX_SUPPORT), force_lo_n=a.force_lo_n,
+                      force_hi_n=a.force_hi_n, fit_rmse_n=min(a.fit_rmse_n, MAX_FIT_RMSE_N))
             for a in model.axes
         ),
         memory=None if model.memory is None else MemoryLaw(

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import msgpack
 
 from shared import protocol
 
@@ -55,7 +54,7 @@ class SeqGaps:
     def __init__(self) -> None:
         self.received = 0
         self.unreadable = 0
-        """Payloads that are not msgpack maps with an integer ``seq``."""
+        """Payloads without a readable message header (``protocol.peek``)."""
         self.missing = 0
         self.not_increasing = 0
         self.first: int | None = None
@@ -67,12 +66,8 @@ class SeqGaps:
     def observe(self, payload: bytes) -> None:
         self.received += 1
         try:
-            obj = msgpack.unpackb(payload, raw=False)
-            seq, tag = obj["seq"], obj.get("type")
-        except Exception:  # noqa: BLE001 - not msgpack, not a map, no seq: all the same here
-            self.unreadable += 1
-            return
-        if not isinstance(seq, int) or isinstance(seq, bool):
+            tag, seq = protocol.peek(payload)
+        except protocol.ProtocolError:  # not msgpack, not a message, no seq: all the same here
             self.unreadable += 1
             return
         self.types[str(tag)] = self.types.get(str(tag), 0) + 1

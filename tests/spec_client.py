@@ -10,12 +10,14 @@ that this client does not reproduce, is a defect of the code or of the spec.
 from __future__ import annotations
 
 import math
+import struct
 
 import msgpack
 
-VERSION = 1
-MAX_PAYLOAD = 65_536
-MAX_STR, MAX_ARRAY, MAX_MAP = 64, 64, 32
+VERSION = 2
+TYPES = {1: "motion", 2: "impedance", 3: "force", 4: "status"}
+MAX_PAYLOAD = 4096
+MAX_STR, MAX_BIN, MAX_ARRAY, MAX_MAP = 64, 1024, 16, 16
 U64, I63 = 2**64 - 1, 2**63 - 1
 
 
@@ -59,58 +61,66 @@ def _choice(name, x, options):
     return x
 
 
-def _fields(name, m, required, optional=()):
-    if not isinstance(m, dict):
-        raise SpecError(f"{name}: not a map")
-    keys = set(m)
-    missing, unknown = set(required) - keys, keys - set(required) - set(optional)
-    if missing or unknown:
-        raise SpecError(f"{name}: missing {sorted(missing)}, unknown {sorted(unknown)}")
-
-
 def _range_holds_zero(name, lo, hi):
     if not lo <= 0.0 <= hi:
         raise SpecError(f"{name}: [{lo}, {hi}] does not contain 0")
 
 
+def _elements(name, x, n):
+    if not isinstance(x, list) or len(x) != n:
+        raise SpecError(f"{name}: not an array of {n} elements")
+    return x
+
+
+def _block(name, data, kind, fields):
+    """§3: a bin of little-endian float32 ("f") or float16 ("e"), read into the named fields of §4
+    in order; ``fields`` holds (name, length, is_vector)."""
+    count = sum(n for _, n, _ in fields)
+    if not isinstance(data, bytes) or len(data) != count * struct.calcsize(kind):
+        raise SpecError(f"{name}: not a bin of {count} {'float32' if kind == 'f' else 'float16'}")
+    values = list(struct.unpack(f"<{count}{kind}", data))
+    out, at = {}, 0
+    for field, n, vector in fields:
+        out[field] = values[at:at + n] if vector else values[at]
+        at += n
+    return out
+
+
 # --------------------------------------------------------------------------- §4 messages
 
 
-def _motion(m):
+def _motion(e):
+    kinematics, clutch, held = e
+    m = _block("kinematics", kinematics, "f", (("pos_m", 3, True), ("vel_m_s", 3, True), ("quat_wxyz", 4, True),
+                                             ("grip", 1, False)))
     q = _reals("quat_wxyz", m["quat_wxyz"], 4, 1.001)
     if abs(math.sqrt(sum(v * v for v in q)) - 1.0) > 1e-3:
         raise SpecError("quat_wxyz: not a unit quaternion")
     _reals("pos_m", m["pos_m"], 3, 10)
     _reals("vel_m_s", m["vel_m_s"], 3, 100)
     _real("grip", m["grip"], 0, 1)
-    _flag("clutch", m["clutch"])
-    _flag("held", m["held"])
+    m["clutch"], m["held"] = _flag("clutch", clutch), _flag("held", held)
+    return m
 
 
 def _axis(name, a):
-    _fields(name, a, ("order", "params", "support_lo", "support_hi", "force_lo_n", "force_hi_n", "fit_rmse_n"))
-    order = _int(f"{name}.order", a["order"], 1, 5)
+    order = a["order"]
     _reals(f"{name}.params", a["params"], 3 * order, 1e9)
-    lo = _reals(f"{name}.support_lo", a["support_lo"], 3, 1e6, hi=0.0)
-    hi = _reals(f"{name}.support_hi", a["support_hi"], 3, 1e6, lo=0.0)
+    lo = _reals(f"{name}.support_lo", a["support_lo"], 3, 65504, hi=0.0)
+    hi = _reals(f"{name}.support_hi", a["support_hi"], 3, 65504, lo=0.0)
     if any(x > y for x, y in zip(lo, hi)):
         raise SpecError(f"{name}: support_lo above support_hi")
     f_lo = _real(f"{name}.force_lo_n", a["force_lo_n"], -1000, 1000)
     f_hi = _real(f"{name}.force_hi_n", a["force_hi_n"], -1000, 1000)
     _range_holds_zero(f"{name}.force", f_lo, f_hi)
-    _real(f"{name}.fit_rmse_n", a["fit_rmse_n"], 0, 1e6)
+    _real(f"{name}.fit_rmse_n", a["fit_rmse_n"], 0, 65504)
 
 
 def _memory_axis(name, a):
-    _fields(name, a, ("first_knot_m", "knot_spacing_m", "force_n", "damping_n_s_m", "force_lo_n", "force_hi_n",
-                      "coupling_n_m2", "cross_n_m", "max_stiffness_n_m"))
     _real(f"{name}.first_knot_m", a["first_knot_m"], -10, 10)
     _real(f"{name}.knot_spacing_m", a["knot_spacing_m"], 0, 1, lo_open=True)
-    force = a["force_n"]
-    if not isinstance(force, list) or not 2 <= len(force) <= 64:
-        raise SpecError(f"{name}.force_n: not 2…64 knots")
-    _reals(f"{name}.force_n", force, None, 1000)
-    _reals(f"{name}.damping_n_s_m", a["damping_n_s_m"], len(force), 1e4, lo=0.0)
+    _reals(f"{name}.force_n", a["force_n"], None, 1000)
+    _reals(f"{name}.damping_n_s_m", a["damping_n_s_m"], len(a["force_n"]), 1e4, lo=0.0)
     _range_holds_zero(f"{name}.force", _real(f"{name}.force_lo_n", a["force_lo_n"], -1000, 1000),
                       _real(f"{name}.force_hi_n", a["force_hi_n"], -1000, 1000))
     _reals(f"{name}.coupling_n_m2", a["coupling_n_m2"], 3, 1e9)
@@ -118,95 +128,116 @@ def _memory_axis(name, a):
     _real(f"{name}.max_stiffness_n_m", a["max_stiffness_n_m"], 0, 1e6, lo_open=True)
 
 
-def _memory(m):
-    _fields("memory", m, ("anchor_m", "in_contact", "normal_axis", "normal_sign", "contact_n", "place_m", "axes"))
-    _reals("memory.anchor_m", m["anchor_m"], 3, 10)
-    _flag("memory.in_contact", m["in_contact"])
-    _int("memory.normal_axis", m["normal_axis"], -1, 2)
-    if _real("memory.normal_sign", m["normal_sign"], -1, 1) not in (-1.0, 1.0):
+def _memory(x):
+    in_contact, normal_axis, normal_sign, knots, law_f32, law_f16 = _elements("memory", x, 6)
+    knots = [_int(f"memory.knots[{i}]", k, 2, 64) for i, k in enumerate(_elements("memory.knots", knots, 3))]
+    f32 = (("anchor_m", 3, True), ("contact_n", 1, False), ("place_m", 1, False))
+    for i, k in enumerate(knots):
+        f32 += tuple((f"{i}.{f}", n, v) for f, n, v in (("first_knot_m", 1, False), ("knot_spacing_m", 1, False),
+                     ("max_stiffness_n_m", 1, False), ("coupling_n_m2", 3, True), ("cross_n_m", 3, True),
+                     ("force_n", k, True)))
+    f16 = ()
+    for i, k in enumerate(knots):
+        f16 += ((f"{i}.force_lo_n", 1, False), (f"{i}.force_hi_n", 1, False), (f"{i}.damping_n_s_m", k, True))
+    values = {**_block("memory.law_f32", law_f32, "f", f32), **_block("memory.law_f16", law_f16, "e", f16)}
+    m = {"anchor_m": values["anchor_m"], "contact_n": values["contact_n"], "place_m": values["place_m"],
+         "in_contact": _flag("memory.in_contact", in_contact),
+         "normal_axis": _int("memory.normal_axis", normal_axis, -1, 2),
+         "normal_sign": float(_int("memory.normal_sign", normal_sign, -1, 1)),
+         "axes": [{f.split(".", 1)[1]: v for f, v in values.items() if f.startswith(f"{i}.")} for i in range(3)]}
+    if m["normal_sign"] == 0:
         raise SpecError("memory.normal_sign: not -1 or 1")
+    _reals("memory.anchor_m", m["anchor_m"], 3, 10)
     _real("memory.contact_n", m["contact_n"], 0, 1000, lo_open=True)
     _real("memory.place_m", m["place_m"], 0, 1, lo_open=True)
-    if not isinstance(m["axes"], list) or len(m["axes"]) != 3:
-        raise SpecError("memory.axes: not 3 maps")
     for i, a in enumerate(m["axes"]):
         _memory_axis(f"memory.axes[{i}]", a)
+    return m
 
 
-def _impedance(m):
-    _int("window_end_ns", m["window_end_ns"], 0, I63)
+def _impedance(e, stamp_ns):
+    age, motion_def, orders, model_f32, model_f16, *law = e
+    m = {"window_end_ns": stamp_ns - _int("window_age_ns", age, 0, stamp_ns)}
+    m["motion_def"] = ("increment", "contact_onset")[_int("motion_def", motion_def, 0, 1)]
+    orders = [_int(f"orders[{i}]", n, 1, 5) for i, n in enumerate(_elements("orders", orders, 3))]
+    f32 = (("window_s", 1, False), ("increment_s", 1, False), ("reference_pos_m", 3, True), ("feature_scale", 3, True))
+    f32 += tuple((f"{i}.params", 3 * n, True) for i, n in enumerate(orders))
+    f16 = ()
+    for i in range(3):
+        f16 += tuple((f"{i}.{f}", n, n > 1) for f, n in (("support_lo", 3), ("support_hi", 3), ("force_lo_n", 1),
+                                                           ("force_hi_n", 1), ("fit_rmse_n", 1)))
+    values = {**_block("model_f32", model_f32, "f", f32), **_block("model_f16", model_f16, "e", f16)}
+    m.update({k: values[k] for k in ("window_s", "increment_s", "reference_pos_m", "feature_scale")})
+    m["axes"] = [{"order": n, **{f.split(".", 1)[1]: v for f, v in values.items() if f.startswith(f"{i}.")}}
+                 for i, n in enumerate(orders)]
     _real("window_s", m["window_s"], 0, 60, lo_open=True)
-    motion_def = _choice("motion_def", m["motion_def"], ("increment", "contact_onset"))
     _real("increment_s", m["increment_s"], 0, 60)
     _reals("reference_pos_m", m["reference_pos_m"], 3, 10)
-    _reals("feature_scale", m["feature_scale"], 3, 1e6, lo=1e-9)
-    if not isinstance(m["axes"], list) or len(m["axes"]) != 3:
-        raise SpecError("axes: not 3 maps")
+    _reals("feature_scale", m["feature_scale"], 3, 1e6, lo=float(struct.unpack("<f", struct.pack("<f", 1e-9))[0]))
     for i, a in enumerate(m["axes"]):
         _axis(f"axes[{i}]", a)
-    if "memory" in m:
-        if motion_def != "contact_onset":
+    if law:
+        if m["motion_def"] != "contact_onset":
             raise SpecError("memory: needs motion_def contact_onset")
-        _memory(m["memory"])
+        m["memory"] = _memory(law[0])
+    return m
 
 
-def _force(m):
+def _force(e):
+    (block,) = e
+    m = _block("force_n", block, "f", (("force_n", 3, True),))
     _reals("force_n", m["force_n"], 3, 1000)
+    return m
 
 
-def _status(m):
-    _choice("role", m["role"], ("leader", "follower"))
-    _choice("state", m["state"], ("ok", "stale", "holding", "estop", "fault"))
-    rates = m["rates_hz"]
+def _status(e):
+    role, state, rates, hist, dropped, invalid = e
+    _choice("role", role, ("leader", "follower"))
+    _choice("state", state, ("ok", "stale", "holding", "estop", "fault"))
     if not isinstance(rates, dict) or len(rates) > 16:
         raise SpecError("rates_hz: not a map of at most 16")
     for k, v in rates.items():
         if not isinstance(k, str) or not 1 <= len(k.encode()) <= 64:
             raise SpecError("rates_hz: a key is not 1–64 bytes")
         _real(f"rates_hz[{k}]", v, 0, 1e6)
-    hist = m["order_histogram"]
-    if not isinstance(hist, list) or len(hist) != 5:
-        raise SpecError("order_histogram: not 5 ints")
-    for i, n in enumerate(hist):
+    for i, n in enumerate(_elements("order_histogram", hist, 5)):
         _int(f"order_histogram[{i}]", n, 0, U64)
-    _int("dropped", m["dropped"], 0, U64)
-    _int("invalid", m["invalid"], 0, U64)
+    return {"role": role, "state": state, "rates_hz": rates, "order_histogram": hist,
+            "dropped": _int("dropped", dropped, 0, U64), "invalid": _int("invalid", invalid, 0, U64)}
 
 
-MESSAGES = {
-    "motion": (("pos_m", "vel_m_s", "quat_wxyz", "grip", "clutch", "held"), (), _motion),
-    "impedance": (("window_end_ns", "window_s", "motion_def", "increment_s", "reference_pos_m", "feature_scale", "axes"),
-                  ("memory",), _impedance),
-    "force": (("force_n",), (), _force),
-    "status": (("role", "state", "rates_hz", "order_histogram", "dropped", "invalid"), (), _status),
-}
+ELEMENTS = {"motion": (3,), "impedance": (5, 6), "force": (1,), "status": (6,)}
+"""§4: how many elements follow the header, per type."""
 
 
 def decode(payload: bytes, expected_type: str | None = None) -> dict:
-    """The message as a dict, every rule of §3–§4 checked; ``SpecError`` otherwise."""
+    """The message as a dict of its §4 fields (``type`` a name), every rule of §3–§4 checked;
+    ``SpecError`` otherwise."""
     if not isinstance(payload, (bytes, bytearray)) or len(payload) > MAX_PAYLOAD:
-        raise SpecError("payload: not bytes of at most 65 536")
+        raise SpecError("payload: not bytes of at most 4 096")
     try:
-        m = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_str_len=MAX_STR, max_bin_len=0,
+        m = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_str_len=MAX_STR, max_bin_len=MAX_BIN,
                             max_ext_len=0, max_array_len=MAX_ARRAY, max_map_len=MAX_MAP)
     except Exception as exc:  # noqa: BLE001 - whatever msgpack says, it is not one message
         raise SpecError(f"not one msgpack object: {exc}") from None
-    if not isinstance(m, dict):
-        raise SpecError("not a map")
-    if m.get("v") != VERSION or isinstance(m.get("v"), bool):
-        raise SpecError("v: not 1")
-    kind = m.get("type")
-    if kind not in MESSAGES or (expected_type is not None and kind != expected_type):
-        raise SpecError(f"type: {kind!r}")
-    required, optional, check = MESSAGES[kind]
-    _fields(kind, m, HEADER + required, optional)
-    _int("seq", m["seq"], 0, U64)
-    _int("stamp_ns", m["stamp_ns"], 0, I63)
-    check(m)
-    return m
-
-
-HEADER = ("v", "type", "seq", "stamp_ns")
+    if not isinstance(m, list) or len(m) < 4:
+        raise SpecError("not an array with a header")
+    v, code, seq, stamp_ns, *rest = m
+    if v != VERSION or isinstance(v, bool):
+        raise SpecError("v: not 2")
+    kind = TYPES.get(code) if type(code) is int else None
+    if kind is None or (expected_type is not None and kind != expected_type):
+        raise SpecError(f"type: {code!r}")
+    if len(rest) not in ELEMENTS[kind]:
+        raise SpecError(f"{kind}: {len(rest)} elements after the header")
+    header = {"v": v, "type": kind, "seq": _int("seq", seq, 0, U64), "stamp_ns": _int("stamp_ns", stamp_ns, 0, I63)}
+    if kind == "motion":
+        return {**header, **_motion(rest)}
+    if kind == "impedance":
+        return {**header, **_impedance(rest, stamp_ns)}
+    if kind == "force":
+        return {**header, **_force(rest)}
+    return {**header, **_status(rest)}
 
 
 # --------------------------------------------------------------------------- §6 rendering

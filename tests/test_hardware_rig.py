@@ -230,7 +230,7 @@ def test_the_follower_service_runs_on_the_hardware_rig(kortex, bota, bus, config
     assert stats["samples"] > 0.6 * 400 * 1.0
     assert stats["samples"] <= stats["loop"]["ticks"] <= stats["samples"] + 1  # one sample per pass
     # On change: at least the 50 ms keep-alive.
-    assert models >= 0.6 * 20 * (1.0 - 0.2) and 500 < nbytes / models < 4000  # an ImpedanceMsg with its long-memory law
+    assert models >= 0.6 * 20 * (1.0 - 0.2) and 150 < nbytes / models < 2000  # an ImpedanceMsg, with a law once it has one
     saved = np.load(record)
     assert "true_n" not in saved.files and len(saved["measured_n"]) == stats["samples"]
     assert kortex.open_links == set() and [bus.servo(i).get("Torque Enable") for i in IDS] == [0, 0, 0, 0]

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import msgpack
-
 from shared import protocol
 from shared.realtime import Inbox, Latest
 from shared.status import SeqGaps, link_counts
 
 
 def _seq(seq: int) -> bytes:
-    return msgpack.packb({"v": 1, "type": "motion", "seq": seq})
+    return _motion(seq)
 
 
 def test_inbox_counts_the_oldest_it_pushes_out_and_what_is_left() -> None:

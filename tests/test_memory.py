@@ -10,6 +10,7 @@ from shared import protocol
 from shared.nima import IdentifyConfig, MemoryConfig, evaluate
 from shared.nima.layers import ContactModelIdentifier
 from shared.nima.memory import MemoryIdentifier, law_force_batch
+from tests.wire_tools import element, repack, tamper, wire
 
 
 def press(depths_m: np.ndarray, stiffness_n_m: float = 400.0, rate_hz: float = 2000.0, x_m: float = 0.0):
@@ -121,32 +122,26 @@ def test_a_model_with_a_law_survives_the_wire_and_renders_the_same() -> None:
     rng = np.random.default_rng(0)
     for _ in range(50):
         basis = rng.normal(0, [[0.004], [0.02], [0.2]], (3, 3))
-        assert np.allclose(evaluate(back, basis), evaluate(model, basis), atol=1e-12)
+        # float32 knots and parameters, float16 damping (2^-11 relative: b·v of 2 N moves by 0.5 mN) and
+        # ranges (rounded outward): within 1 mN, a fiftieth of the smallest difference a hand can feel.
+        assert np.allclose(evaluate(back, basis), evaluate(model, basis), rtol=0, atol=1e-3)
 
 
 def test_a_model_without_a_law_is_the_message_it_always_was() -> None:
-    wire = protocol.encode(protocol.impedance_msg(_identified("nima"), 1, 10, 10))
-    import msgpack
-
-    assert "memory" not in msgpack.unpackb(wire)
+    data = protocol.encode(protocol.impedance_msg(_identified("nima"), 1, 10, 10))
+    assert len(wire(protocol.decode(data))) == len(protocol.HEADER) + len(protocol.IMPEDANCE_ELEMENTS)  # no law element
 
 
 def test_a_bad_law_is_refused_with_its_place_named() -> None:
-    import msgpack
-
-    model = _identified("memory")
-    obj = msgpack.unpackb(protocol.encode(protocol.impedance_msg(model, 1, 10, 10)))
-    obj["memory"]["axes"][2]["force_n"][1] = float("nan")
+    msg = protocol.impedance_msg(_identified("memory"), 1, 10, 10)
     with pytest.raises(protocol.ProtocolError, match=r"^memory\.axes\[2\]\.force_n\[1\]"):
-        protocol.decode(msgpack.packb(obj), protocol.ImpedanceMsg)
-    obj = msgpack.unpackb(protocol.encode(protocol.impedance_msg(model, 1, 10, 10)))
-    obj["memory"]["axes"][0]["damping_n_s_m"][0] = -1.0
-    with pytest.raises(protocol.ProtocolError, match=r"damping_n_s_m\[0\]"):
-        protocol.decode(msgpack.packb(obj), protocol.ImpedanceMsg)
-    obj = msgpack.unpackb(protocol.encode(protocol.impedance_msg(model, 1, 10, 10)))
-    obj["motion_def"] = "increment"
+        protocol.decode(tamper(msg, ("memory", "axes", 2, "force_n", 1), float("nan")), protocol.ImpedanceMsg)
+    with pytest.raises(protocol.ProtocolError, match=r"^memory\.axes\[0\]\.damping_n_s_m\[0\]"):
+        protocol.decode(tamper(msg, ("memory", "axes", 0, "damping_n_s_m", 0), -1.0), protocol.ImpedanceMsg)
+    obj = wire(msg)
+    obj[element(protocol.ImpedanceMsg, "motion_def")] = protocol.MOTION_DEFS.index("increment")
     with pytest.raises(protocol.ProtocolError, match="contact_onset"):
-        protocol.decode(msgpack.packb(obj), protocol.ImpedanceMsg)
+        protocol.decode(repack(obj), protocol.ImpedanceMsg)
 
 
 def test_the_memory_needs_the_contact_onset_definition() -> None:

@@ -389,7 +389,8 @@ def test_identified_models_are_valid_on_the_wire() -> None:
             msg = protocol.impedance_msg(model, seq=k, stamp_ns=10**18, window_end_ns=10**18)
             back = protocol.impedance_model(protocol.decode(protocol.encode(msg), protocol.ImpedanceMsg))
             basis = np.stack([kin[k, 0] - model.reference_pos_m, kin[k, 1], kin[k, 2]])
-            assert evaluate(back, basis) == pytest.approx(evaluate(model, basis), rel=1e-12, abs=1e-12)
+            # The wire carries float32 parameters and float16 ranges rounded outward (2^-11 relative).
+            assert evaluate(back, basis) == pytest.approx(evaluate(model, basis), rel=1e-3, abs=1e-4)
             assert back.orders == model.orders
 
 

@@ -396,14 +396,15 @@ def test_leader_hand_eye_maps_motion_into_the_camera_view_and_force_back() -> No
         sent.append(protocol.decode(motion, protocol.MotionMsg))
     pos = np.array([m.pos_m for m in sent])
     # While held, the tool moves along the camera's "right", half as far as the hand.
-    np.testing.assert_allclose(pos[99] - pos[0], 0.5 * r_bd @ (0.01 * 99e-3 * right * 10), atol=1e-12)
-    np.testing.assert_allclose(sent[50].vel_m_s, 0.5 * r_bd @ (0.1 * right), atol=1e-12)
+    # (Positions and velocities travel as float32: 6e-8 relative.)
+    np.testing.assert_allclose(pos[99] - pos[0], 0.5 * r_bd @ (0.01 * 99e-3 * right * 10), atol=1e-8)
+    np.testing.assert_allclose(sent[50].vel_m_s, 0.5 * r_bd @ (0.1 * right), atol=1e-8)
     # The clutch: the tool holds while the hand moves on, then resumes from there without a jump.
     np.testing.assert_allclose(pos[100:150], np.repeat(pos[99:100], 50, axis=0), atol=1e-15)
     assert np.linalg.norm(pos[151] - pos[150]) < 2 * np.linalg.norm(pos[99] - pos[98]) + 1e-15
     # The force comes back through the transposed chain, times the gain.
-    np.testing.assert_allclose(leader.force_n, measured, atol=1e-12)
-    np.testing.assert_allclose(device_force, 0.8 * r_bd.T @ measured, atol=1e-12)
+    np.testing.assert_allclose(leader.force_n, measured, atol=1e-6)  # a float32 force
+    np.testing.assert_allclose(device_force, 0.8 * r_bd.T @ leader.force_n, atol=1e-12)
     leader.mapping.force_gain = 0.0
     device_force, _ = leader.step(0.3, _moving_state(0.3, pos[-1], held=True))
     np.testing.assert_array_equal(device_force, np.zeros(3))

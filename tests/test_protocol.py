@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import functools
 import io
 import math
 import re
@@ -29,6 +30,8 @@ from shared.protocol import (
     AxisModel,
     ForceMsg,
     ImpedanceMsg,
+    MemoryAxis,
+    MemoryLaw,
     Message,
     MotionMsg,
     ProtocolError,
@@ -37,6 +40,7 @@ from shared.protocol import (
     decode,
     encode,
 )
+from tests.wire_tools import element, locate, repack, tamper, wire
 
 MESSAGE_CLASSES = (MotionMsg, ImpedanceMsg, ForceMsg, StatusMsg)
 FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -87,12 +91,17 @@ motion_msgs = st.builds(
     clutch=st.booleans(),
     held=st.booleans(),
 )
-impedance_msgs = st.builds(
+@st.composite
+def impedance_msgs(draw: st.DrawFn) -> ImpedanceMsg:
+    stamp_ns = draw(stamps)
+    return draw(impedance_bodies(stamp_ns=st.just(stamp_ns), window_end_ns=st.integers(0, stamp_ns)))
+
+
+impedance_bodies = functools.partial(
+    st.builds,
     ImpedanceMsg,
     seq=seqs,
-    stamp_ns=stamps,
-    window_end_ns=stamps,
-    window_s=reals(0.0, p.MAX_WINDOW_S, exclude_min=True),
+    window_s=reals(1e-6, p.MAX_WINDOW_S),  # (far smaller ones round to a float32 0, which is refused)
     motion_def=st.sampled_from(p.MOTION_DEFS),
     increment_s=reals(0.0, p.MAX_INCREMENT_S),
     reference_pos_m=vectors(3, -p.MAX_POS_M, p.MAX_POS_M),
@@ -116,7 +125,7 @@ status_msgs = st.builds(
     dropped=st.integers(0, p.MAX_COUNT),
     invalid=st.integers(0, p.MAX_COUNT),
 )
-any_msgs = st.one_of(motion_msgs, impedance_msgs, force_msgs, status_msgs)
+any_msgs = st.one_of(motion_msgs, impedance_msgs(), force_msgs, status_msgs)
 
 # Arbitrary msgpack-encodable values, to put where a valid field was.
 wire_values = st.recursive(
@@ -182,25 +191,26 @@ EXAMPLES: dict[type[Message], Message] = {
 }
 
 
-def wire(msg: Message) -> dict[str, Any]:
-    """The plain decoded map of an encoded message, for tests that tamper with it."""
-    return msgpack.unpackb(encode(msg))
+LAW = MemoryLaw(
+    anchor_m=(0.01, 0.02, 0.03),
+    in_contact=True,
+    normal_axis=2,
+    normal_sign=1.0,
+    contact_n=0.15,
+    place_m=0.005,
+    axes=tuple(
+        MemoryAxis(first_knot_m=-0.001 * (i + 1), knot_spacing_m=0.0005, force_n=[0.1 * k for k in range(i + 2)],
+                   damping_n_s_m=[2.0] * (i + 2), force_lo_n=-0.5, force_hi_n=2.0, coupling_n_m2=(0.0, 0.0, -10.0),
+                   cross_n_m=(0.0, 1.0, 0.0), max_stiffness_n_m=300.0)
+        for i in range(3)
+    ),
+)
+WITH_LAW = dataclasses.replace(EXAMPLES[ImpedanceMsg], motion_def="contact_onset", memory=LAW)
 
 
-DELETE = object()
-
-
-def mutate(obj: dict[str, Any], path: tuple[Any, ...], value: Any) -> dict[str, Any]:
-    """Return a deep copy of ``obj`` with the item at ``path`` replaced (or deleted)."""
-    out = copy.deepcopy(obj)
-    parent = out
-    for step in path[:-1]:
-        parent = parent[step]
-    if value is DELETE:
-        del parent[path[-1]]
-    else:
-        parent[path[-1]] = value
-    return out
+def rejects(data: Any, match: str, expected: type[Message] | None = None) -> None:
+    with pytest.raises(ProtocolError, match=match):
+        decode(data if isinstance(data, bytes) else repack(data), expected)
 
 
 def assert_all_finite(value: Any) -> None:
@@ -229,20 +239,35 @@ def test_round_trip_equals_original(msg: Message) -> None:
     assert encode(decode(data)) == data
 
 
-@pytest.mark.parametrize("cls", MESSAGE_CLASSES)
-def test_wire_map_has_header_and_exactly_the_fields(cls: type[Message]) -> None:
-    obj = wire(EXAMPLES[cls])
-    assert obj["v"] == p.SCHEMA_VERSION
-    assert obj["type"] == cls.TYPE
-    optional = set(getattr(cls, "OPTIONAL", ()))
-    assert set(obj) == {"v", "type"} | {f.name for f in dataclasses.fields(cls)} - optional  # the example has no law
+def test_a_law_round_trips() -> None:
+    assert decode(encode(WITH_LAW)) == WITH_LAW
+    assert len(wire(WITH_LAW)) == len(p.HEADER) + len(p.IMPEDANCE_ELEMENTS) + 1
 
 
-def test_floats_are_packed_as_float64_even_when_given_as_ints() -> None:
+@pytest.mark.parametrize("msg", [*EXAMPLES.values(), WITH_LAW], ids=lambda m: m.TYPE)
+def test_wire_array_has_header_and_exactly_the_elements(msg: Message) -> None:
+    obj = wire(msg)
+    assert obj[:4] == [p.SCHEMA_VERSION, p.TYPE_CODES[msg.TYPE], msg.seq, msg.stamp_ns]
+    extra = 1 if getattr(msg, "memory", None) is not None else 0
+    assert len(obj) == len(p.HEADER) + len(p.ELEMENTS[msg.TYPE]) + extra
+
+
+def test_floats_travel_as_float32_blocks_even_when_given_as_ints() -> None:
     data = encode(ForceMsg(seq=0, stamp_ns=0, force_n=[1, 2, 3]))
-    for x in (1.0, 2.0, 3.0):
-        assert b"\xcb" + struct.pack(">d", x) in data
+    assert wire(decode(data))[4] == struct.pack("<3f", 1.0, 2.0, 3.0)
     assert data == encode(ForceMsg(seq=0, stamp_ns=0, force_n=[1.0, 2.0, 3.0]))
+
+
+def test_a_message_holds_its_wire_precision_and_ranges_round_outward() -> None:
+    axis = example_axis(1)
+    msg = dataclasses.replace(axis, params=(0.1, 0.2, 0.3), support_lo=(-0.001, -0.01, -0.3), support_hi=(0.001, 0.01, 0.3),
+                              force_lo_n=-0.3, force_hi_n=0.7, fit_rmse_n=0.01)
+    assert msg.params == tuple(float(np.float32(x)) for x in (0.1, 0.2, 0.3))
+    for wire_value, true_value in zip(msg.support_lo + (msg.force_lo_n,), (-0.001, -0.01, -0.3, -0.3)):
+        assert wire_value <= true_value and wire_value == float(np.float16(wire_value))
+    for wire_value, true_value in zip(msg.support_hi + (msg.force_hi_n,), (0.001, 0.01, 0.3, 0.7)):
+        assert wire_value >= true_value and wire_value == float(np.float16(wire_value))
+    assert msg.force_hi_n - 0.7 < 0.7 * 2**-10  # one float16 step at most
 
 
 def test_numpy_inputs_become_tuples_of_python_floats() -> None:
@@ -263,15 +288,10 @@ def test_numpy_inputs_become_tuples_of_python_floats() -> None:
     assert decode(encode(msg)) == msg
 
 
-def test_ints_are_accepted_where_floats_are_expected_on_the_wire() -> None:
-    obj = mutate(wire(EXAMPLES[MotionMsg]), ("pos_m",), [0, 1, -1])
-    msg = decode(msgpack.packb(obj), MotionMsg)
-    assert msg.pos_m == (0.0, 1.0, -1.0) and all(type(x) is float for x in msg.pos_m)
-
-
-def test_float32_on_the_wire_is_accepted() -> None:
-    data = msgpack.packb(wire(EXAMPLES[ForceMsg]), use_single_float=True)
-    assert decode(data, ForceMsg).force_n == (0.5, -1.0, 2.0)
+def test_ints_and_float64_are_accepted_as_rates() -> None:
+    obj = wire(EXAMPLES[StatusMsg])
+    obj[element(StatusMsg, "rates_hz")] = {"identify": 100, "ingest": 2000.0}
+    assert decode(msgpack.packb(obj, use_bin_type=True), StatusMsg).rates_hz == {"identify": 100.0, "ingest": 2000.0}
 
 
 def test_messages_are_immutable() -> None:
@@ -286,7 +306,7 @@ def test_encode_refuses_non_messages() -> None:
     with pytest.raises(TypeError):
         encode(example_axis())  # type: ignore[arg-type]
     with pytest.raises(TypeError):
-        encode({"v": 1})  # type: ignore[arg-type]
+        encode({"v": 2})  # type: ignore[arg-type]
 
 
 def test_decode_refuses_a_non_message_expected_type() -> None:
@@ -298,79 +318,66 @@ def test_accepted_ranges_keep_rendering_finite() -> None:
     # The documented reason for the bounds: the largest feature the leader can form after clamping
     # to the support, raised to the highest order, times the largest parameter, summed over all
     # terms, stays finite in float64 with a wide margin.
-    feature = p.MAX_SUPPORT / p.MIN_FEATURE_SCALE
+    feature = p.MAX_SUPPORT / float(np.float32(p.MIN_FEATURE_SCALE))
     worst = 3 * p.MAX_ORDER * p.MAX_PARAM_N * feature**p.MAX_ORDER
     assert math.isfinite(worst) and worst < 1e90
+
+
+def test_the_largest_valid_message_fits_the_decoder_limits() -> None:
+    big = dataclasses.replace(
+        WITH_LAW, axes=(example_axis(5),) * 3,
+        memory=dataclasses.replace(LAW, axes=tuple(dataclasses.replace(a, force_n=[0.0] * p.MAX_KNOTS,
+                                                                       damping_n_s_m=[0.0] * p.MAX_KNOTS) for a in LAW.axes)))
+    data = encode(big)
+    assert decode(data) == big and len(data) < p.MAX_MESSAGE_BYTES // 2
+    assert len(encode(dataclasses.replace(EXAMPLES[ImpedanceMsg], seq=2**32 - 1, axes=(example_axis(5),) * 3))) <= 300
 
 
 # --- rejection: one test per rule -----------------------------------------------------------------
 
 
-def rejects(obj: Any, match: str, expected: type[Message] | None = None) -> None:
-    with pytest.raises(ProtocolError, match=match):
-        decode(msgpack.packb(obj), expected)
+def test_a_version_1_map_is_refused_with_one_clear_line() -> None:
+    v1 = {"v": 1, "type": "force", "seq": 1, "stamp_ns": 2, "force_n": [0.0, 0.0, 1.0]}
+    with pytest.raises(ProtocolError, match=r"^v: schema version 1 \(a msgpack map\) is not 2; .* upgraded$"):
+        decode(msgpack.packb(v1))
 
 
-def all_paths(obj: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
-    """Every key/index path into a decoded message, containers and leaves alike."""
-    if isinstance(obj, dict):
-        items = list(obj.items())
-    elif isinstance(obj, list):
-        items = list(enumerate(obj))
-    else:
-        return []
-    paths: list[tuple[Any, ...]] = []
-    for key, value in items:
-        paths.append(prefix + (key,))
-        paths.extend(all_paths(value, prefix + (key,)))
-    return paths
+@pytest.mark.parametrize("msg", [*EXAMPLES.values(), WITH_LAW], ids=lambda m: m.TYPE)
+def test_missing_and_extra_elements(msg: Message) -> None:
+    obj = wire(msg)
+    shorter = obj[:-1] if msg is not WITH_LAW else obj[:-2]  # without its law the message is one element short
+    rejects(shorter, r"^message: a '\w+' message has [\d or]+ elements, got")
+    longer = obj + [0] * (2 if msg is EXAMPLES[ImpedanceMsg] else 1)  # one more would be taken for a law
+    rejects(longer, r"^message: a '\w+' message has [\d or]+ elements, got")
 
 
-# Paths to every named field, nested ones included (rates_hz entries are data, not fields).
-FIELD_PATHS = [
-    (cls, path)
-    for cls in MESSAGE_CLASSES
-    for path in all_paths(wire(EXAMPLES[cls]))
-    if not isinstance(path[-1], int) and not (path[0] == "rates_hz" and len(path) > 1)
-]
+@pytest.mark.parametrize("drop", [0, 1, 6])
+def test_a_law_with_missing_or_extra_elements(drop: int) -> None:
+    obj = wire(WITH_LAW)
+    law = obj[-1]
+    obj[-1] = law[:drop] if drop < 6 else law + [1]
+    rejects(obj, r"^memory: expected 6 elements")
 
 
-def path_id(value: Any) -> str:
-    return value.TYPE if isinstance(value, type) else ".".join(map(str, value))
-
-
-@pytest.mark.parametrize(("cls", "path"), FIELD_PATHS, ids=path_id)
-def test_missing_field(cls: type[Message], path: tuple[Any, ...]) -> None:
-    name = re.escape(field_name(path))
-    rejects(mutate(wire(EXAMPLES[cls]), path, DELETE), rf"^{name}: missing")
-
-
-@pytest.mark.parametrize("cls", MESSAGE_CLASSES)
-def test_extra_field(cls: type[Message]) -> None:
-    rejects(mutate(wire(EXAMPLES[cls]), ("extra_n",), 1.0), r"^'extra_n': unknown field")
-
-
-def test_extra_field_in_axis() -> None:
-    obj = mutate(wire(EXAMPLES[ImpedanceMsg]), ("axes", 1, "gain"), 1.0)
-    rejects(obj, r"^axes\[1\]\.'gain': unknown")
-
-
-@pytest.mark.parametrize("version", [0, 2, -1, 1.0, True, "1", None, [1]])
+@pytest.mark.parametrize("version", [0, 3, -1, 2.0, True, "2", None, [2]])
 def test_wrong_version(version: Any) -> None:
-    rejects(mutate(wire(EXAMPLES[MotionMsg]), ("v",), version), r"^v: schema version")
+    obj = wire(EXAMPLES[MotionMsg])
+    obj[0] = version
+    rejects(obj, r"^v: schema version")
 
 
-@pytest.mark.parametrize("tag", ["teleport", "Motion", "", 1, None, ["motion"]])
-def test_unknown_type_tag(tag: Any) -> None:
-    rejects(mutate(wire(EXAMPLES[MotionMsg]), ("type",), tag), r"^type: unknown")
+@pytest.mark.parametrize("code", [0, 5, -1, "motion", None, 1.0, True, [1]])
+def test_unknown_type_code(code: Any) -> None:
+    obj = wire(EXAMPLES[MotionMsg])
+    obj[1] = code
+    rejects(obj, r"^type: unknown")
 
 
 @pytest.mark.parametrize("cls", MESSAGE_CLASSES)
 def test_type_mismatch_with_expected_type(cls: type[Message]) -> None:
     for other in MESSAGE_CLASSES:
         if other is not cls:
-            match = rf"^type: got '{cls.TYPE}', expected '{other.TYPE}'"
-            rejects(wire(EXAMPLES[cls]), match, other)
+            rejects(wire(EXAMPLES[cls]), rf"^type: got '{cls.TYPE}', expected '{other.TYPE}'", other)
 
 
 FLOAT_PATHS = [
@@ -384,33 +391,73 @@ FLOAT_PATHS = [
     (ImpedanceMsg, ("reference_pos_m", 0)),
     (ImpedanceMsg, ("feature_scale", 2)),
     (ImpedanceMsg, ("axes", 0, "params", 5)),
+    (ImpedanceMsg, ("axes", 2, "params", 14)),
     (ImpedanceMsg, ("axes", 2, "support_lo", 1)),
     (ImpedanceMsg, ("axes", 1, "support_hi", 0)),
     (ImpedanceMsg, ("axes", 0, "force_lo_n")),
     (ImpedanceMsg, ("axes", 0, "force_hi_n")),
     (ImpedanceMsg, ("axes", 2, "fit_rmse_n")),
-    (StatusMsg, ("rates_hz", "ingest")),
+    (ImpedanceMsg, ("memory", "anchor_m", 2)),
+    (ImpedanceMsg, ("memory", "contact_n")),
+    (ImpedanceMsg, ("memory", "place_m")),
+    (ImpedanceMsg, ("memory", "axes", 0, "first_knot_m")),
+    (ImpedanceMsg, ("memory", "axes", 1, "knot_spacing_m")),
+    (ImpedanceMsg, ("memory", "axes", 2, "max_stiffness_n_m")),
+    (ImpedanceMsg, ("memory", "axes", 1, "coupling_n_m2", 2)),
+    (ImpedanceMsg, ("memory", "axes", 2, "cross_n_m", 0)),
+    (ImpedanceMsg, ("memory", "axes", 2, "force_n", 3)),
+    (ImpedanceMsg, ("memory", "axes", 1, "force_lo_n")),
+    (ImpedanceMsg, ("memory", "axes", 0, "force_hi_n")),
+    (ImpedanceMsg, ("memory", "axes", 2, "damping_n_s_m", 3)),
 ]
 
 
+def example_for(cls: type[Message], path: tuple[Any, ...]) -> Message:
+    return WITH_LAW if path[0] == "memory" else EXAMPLES[cls]
+
+
 def field_name(path: tuple[Any, ...]) -> str:
-    """The name decode reports for ``path``: ``axes[0].params[5]``, ``rates_hz['ingest']``."""
+    """The name decode reports for ``path``: ``axes[0].params[5]``, ``memory.axes[1].force_n[3]``."""
     parts: list[str] = []
     for step in path:
-        if isinstance(step, int):
-            parts.append(f"[{step}]")
-        elif parts == ["rates_hz"]:
-            parts.append(f"[{step!r}]")
-        else:
-            parts.append(("." if parts else "") + step)
+        parts.append(f"[{step}]" if isinstance(step, int) else ("." if parts else "") + step)
     return "".join(parts)
 
 
+def path_id(value: Any) -> str:
+    return value.TYPE if isinstance(value, type) else ".".join(map(str, value))
+
+
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
-@pytest.mark.parametrize(("cls", "path"), FLOAT_PATHS)
+@pytest.mark.parametrize(("cls", "path"), FLOAT_PATHS, ids=path_id)
 def test_non_finite(cls: type[Message], path: tuple[Any, ...], bad: float) -> None:
     name = re.escape(field_name(path))
-    rejects(mutate(wire(EXAMPLES[cls]), path, bad), rf"^{name}: non-finite")
+    rejects(tamper(example_for(cls, path), path, bad), rf"^{name}: non-finite")
+
+
+BLOCKS = {MotionMsg: (("kinematics", "<f4"),), ForceMsg: (("force_n", "<f4"),),
+          ImpedanceMsg: (("model_f32", "<f4"), ("model_f16", "<f2"))}
+LAW_BLOCKS = (("law_f32", "<f4"), ("law_f16", "<f2"))
+
+
+def test_every_float_of_every_block_is_checked() -> None:
+    """A NaN anywhere in any block is refused: the paths above sample the fields, this covers every float."""
+    for msg in (EXAMPLES[MotionMsg], EXAMPLES[ForceMsg], WITH_LAW):
+        obj = wire(msg)
+        places = [(obj, element(type(msg), name), dtype) for name, dtype in BLOCKS[type(msg)]]
+        if getattr(msg, "memory", None) is not None:
+            places += [(obj[-1], p.MEMORY_ELEMENTS.index(name), dtype) for name, dtype in LAW_BLOCKS]
+        for parent, index, dtype in places:
+            raw = parent[index]
+            values = np.frombuffer(raw, dtype=dtype)
+            assert len(values) > 0
+            for k in range(len(values)):
+                bad = values.copy()
+                bad[k] = np.nan
+                parent[index] = bad.tobytes()
+                with pytest.raises(ProtocolError, match="non-finite"):
+                    decode(repack(obj))
+            parent[index] = raw
 
 
 def test_non_finite_is_refused_at_construction_so_it_is_never_sent() -> None:
@@ -420,19 +467,15 @@ def test_non_finite_is_refused_at_construction_so_it_is_never_sent() -> None:
         dataclasses.replace(example_axis(1), params=[0.0, 0.0, math.inf])
 
 
-OUT_OF_RANGE = [
-    (MotionMsg, ("seq",), -1, "seq"),
-    (MotionMsg, ("stamp_ns",), -1, "stamp_ns"),
-    (MotionMsg, ("stamp_ns",), 2**63, "stamp_ns"),
+BLOCK_OUT_OF_RANGE = [
     (MotionMsg, ("pos_m", 1), 10.5, r"pos_m\[1\]"),
     (MotionMsg, ("pos_m", 1), -10.5, r"pos_m\[1\]"),
     (MotionMsg, ("vel_m_s", 0), 101.0, r"vel_m_s\[0\]"),
-    (MotionMsg, ("quat_wxyz",), [1.01, 0.0, 0.0, 0.0], "quat_wxyz"),
-    (MotionMsg, ("quat_wxyz",), [0.5, 0.5, 0.5, 0.0], "quat_wxyz"),
+    (MotionMsg, ("quat_wxyz", 0), 1.01, r"quat_wxyz\[0\]"),
+    (MotionMsg, ("quat_wxyz", 0), 0.5, "quat_wxyz: norm"),
     (MotionMsg, ("grip",), 1.5, "grip"),
     (MotionMsg, ("grip",), -0.1, "grip"),
     (ForceMsg, ("force_n", 2), 1000.5, r"force_n\[2\]"),
-    (ImpedanceMsg, ("window_end_ns",), -5, "window_end_ns"),
     (ImpedanceMsg, ("window_s",), 0.0, "window_s"),
     (ImpedanceMsg, ("window_s",), 60.5, "window_s"),
     (ImpedanceMsg, ("increment_s",), -0.01, "increment_s"),
@@ -441,152 +484,148 @@ OUT_OF_RANGE = [
     (ImpedanceMsg, ("feature_scale", 0), 0.0, r"feature_scale\[0\]"),
     (ImpedanceMsg, ("feature_scale", 0), -1e-3, r"feature_scale\[0\]"),
     (ImpedanceMsg, ("feature_scale", 1), 1e7, r"feature_scale\[1\]"),
-    (ImpedanceMsg, ("motion_def",), "velocity", "motion_def"),
-    (ImpedanceMsg, ("axes", 0, "order"), 0, r"axes\[0\]\.order"),
-    (ImpedanceMsg, ("axes", 0, "order"), 6, r"axes\[0\]\.order"),
     (ImpedanceMsg, ("axes", 2, "params", 0), 2e9, r"axes\[2\]\.params\[0\]"),
-    (ImpedanceMsg, ("axes", 1, "support_lo", 0), -2e6, r"axes\[1\]\.support_lo\[0\]"),
-    (ImpedanceMsg, ("axes", 1, "support_hi", 2), 2e6, r"axes\[1\]\.support_hi\[2\]"),
     (ImpedanceMsg, ("axes", 0, "force_hi_n"), 1001.0, r"axes\[0\]\.force_hi_n"),
     (ImpedanceMsg, ("axes", 0, "fit_rmse_n"), -0.1, r"axes\[0\]\.fit_rmse_n"),
-    (StatusMsg, ("role",), "surgeon", "role"),
-    (StatusMsg, ("state",), "happy", "state"),
-    (StatusMsg, ("rates_hz", "ingest"), -1.0, r"rates_hz\['ingest'\]"),
-    (StatusMsg, ("order_histogram", 3), -1, r"order_histogram\[3\]"),
-    (StatusMsg, ("dropped",), -1, "dropped"),
-    (StatusMsg, ("invalid",), -1, "invalid"),
+    (ImpedanceMsg, ("memory", "anchor_m", 0), 12.0, r"memory\.anchor_m\[0\]"),
+    (ImpedanceMsg, ("memory", "contact_n"), 0.0, r"memory\.contact_n"),
+    (ImpedanceMsg, ("memory", "place_m"), 2.0, r"memory\.place_m"),
+    (ImpedanceMsg, ("memory", "axes", 1, "knot_spacing_m"), 0.0, r"memory\.axes\[1\]\.knot_spacing_m"),
+    (ImpedanceMsg, ("memory", "axes", 0, "damping_n_s_m", 1), -1.0, r"memory\.axes\[0\]\.damping_n_s_m\[1\]"),
+    (ImpedanceMsg, ("memory", "axes", 2, "max_stiffness_n_m"), 2e6, r"memory\.axes\[2\]\.max_stiffness_n_m"),
 ]
 
 
-@pytest.mark.parametrize(("cls", "path", "value", "name"), OUT_OF_RANGE)
-def test_out_of_range(cls: type[Message], path: tuple[Any, ...], value: Any, name: str) -> None:
-    rejects(mutate(wire(EXAMPLES[cls]), path, value), rf"^{name}")
+@pytest.mark.parametrize(("cls", "path", "value", "name"), BLOCK_OUT_OF_RANGE, ids=lambda v: path_id(v) if isinstance(v, tuple) else None)
+def test_out_of_range_in_a_block(cls: type[Message], path: tuple[Any, ...], value: float, name: str) -> None:
+    rejects(tamper(example_for(cls, path), path, value), rf"^{name}")
+
+
+def test_supports_beyond_float16_are_refused_when_built() -> None:
+    with pytest.raises(ProtocolError, match=r"^support_lo\[0\]: -100000.0 outside"):
+        dataclasses.replace(example_axis(1), support_lo=(-1e5, 0.0, 0.0))
+
+
+# (element name, value, error) for the elements outside the blocks.
+ELEMENT_ERRORS = [
+    (MotionMsg, "seq", -1, "seq"),
+    (MotionMsg, "seq", 1.0, "seq"),
+    (MotionMsg, "seq", True, "seq: expected an integer, got bool"),
+    (MotionMsg, "stamp_ns", -1, "stamp_ns"),
+    (MotionMsg, "stamp_ns", 2**63, "stamp_ns"),
+    (MotionMsg, "stamp_ns", "now", "stamp_ns"),
+    (MotionMsg, "kinematics", [0.0] * 11, "kinematics: expected bin"),
+    (MotionMsg, "kinematics", b"\x00" * 40, r"kinematics: expected 44 bytes"),
+    (MotionMsg, "clutch", 1, "clutch"),
+    (MotionMsg, "held", None, "held"),
+    (ForceMsg, "force_n", b"\x00" * 24, r"force_n: expected 12 bytes"),
+    (ForceMsg, "force_n", "abc", "force_n: expected bin"),
+    (ImpedanceMsg, "window_age_ns", -5, "window_age_ns"),
+    (ImpedanceMsg, "window_age_ns", 2 * 10**18, "window_age_ns"),  # a window older than the epoch
+    (ImpedanceMsg, "window_age_ns", True, "window_age_ns: expected an integer, got bool"),
+    (ImpedanceMsg, "motion_def", 2, "motion_def"),
+    (ImpedanceMsg, "motion_def", "increment", "motion_def"),
+    (ImpedanceMsg, "motion_def", False, "motion_def"),
+    (ImpedanceMsg, "orders", [2, 1], r"orders: expected 3 elements"),
+    (ImpedanceMsg, "orders", [2, 1, 5, 1], r"orders: expected 3 elements"),
+    (ImpedanceMsg, "orders", [0, 1, 5], r"orders\[0\]: 0 outside"),
+    (ImpedanceMsg, "orders", [2, 6, 5], r"orders\[1\]: 6 outside"),
+    (ImpedanceMsg, "orders", [2, 1.0, 5], r"orders\[1\]: expected an integer"),
+    (ImpedanceMsg, "orders", [2, True, 5], r"orders\[1\]: expected an integer, got bool"),
+    (ImpedanceMsg, "orders", [2, 1, 4], r"model_f32: expected \d+ bytes \(\d+ f32 for orders \[2, 1, 4\]\)"),
+    (ImpedanceMsg, "orders", "xyz", "orders"),
+    (ImpedanceMsg, "model_f32", b"", r"model_f32: expected \d+ bytes"),
+    (ImpedanceMsg, "model_f16", b"\x00" * 56, r"model_f16: expected 54 bytes"),
+    (ImpedanceMsg, "model_f16", [0.0] * 3, "model_f16: expected bin"),
+    (StatusMsg, "role", "surgeon", "role"),
+    (StatusMsg, "role", 0, "role"),
+    (StatusMsg, "state", "happy", "state"),
+    (StatusMsg, "rates_hz", [100.0], "rates_hz"),
+    (StatusMsg, "rates_hz", {"": 1.0}, "rates_hz"),
+    (StatusMsg, "rates_hz", {"x" * 65: 1.0}, "payload"),  # over the decoder's string limit
+    (StatusMsg, "rates_hz", {"ingest": "fast"}, r"rates_hz\['ingest'\]"),
+    (StatusMsg, "rates_hz", {"ingest": -1.0}, r"rates_hz\['ingest'\]"),
+    (StatusMsg, "rates_hz", {"ingest": True}, r"rates_hz\['ingest'\]: expected a number, got bool"),
+    (StatusMsg, "rates_hz", {f"r{i}": 1.0 for i in range(p.MAX_RATES + 1)}, "payload"),  # over the map limit
+    (StatusMsg, "order_histogram", [0, 0, 0, 0], r"order_histogram: expected 5 elements"),
+    (StatusMsg, "order_histogram", [0] * 6, r"order_histogram: expected 5 elements"),
+    (StatusMsg, "order_histogram", [0, 0, 0, -1, 0], r"order_histogram\[3\]"),
+    (StatusMsg, "order_histogram", [1.5, 0, 0, 0, 0], r"order_histogram\[0\]"),
+    (StatusMsg, "order_histogram", [True, 0, 0, 0, 0], r"order_histogram\[0\]: expected an integer, got bool"),
+    (StatusMsg, "dropped", -1, "dropped"),
+    (StatusMsg, "invalid", True, "invalid: expected an integer, got bool"),
+]
+
+
+@pytest.mark.parametrize(("cls", "name", "value", "match"), ELEMENT_ERRORS,
+                         ids=[f"{c.TYPE}.{n}-{i}" for i, (c, n, _, _) in enumerate(ELEMENT_ERRORS)])
+def test_a_wrong_element(cls: type[Message], name: str, value: Any, match: str) -> None:
+    obj = wire(EXAMPLES[cls])
+    obj[element(cls, name)] = value
+    rejects(obj, rf"^{match}")
+
+
+LAW_ERRORS = [
+    ("in_contact", 1, r"memory\.in_contact"),
+    ("normal_axis", 3, r"memory\.normal_axis"),
+    ("normal_axis", True, r"memory\.normal_axis"),
+    ("normal_sign", 0, r"memory\.normal_sign: 0\.0 is not -1 or 1"),
+    ("normal_sign", 1.0, r"memory\.normal_sign: expected an integer"),
+    ("knots", [2, 3], r"memory\.knots: expected 3 elements"),
+    ("knots", [1, 3, 4], r"memory\.knots\[0\]: 1 outside"),
+    ("knots", [2, 3, 65], r"memory\.knots\[2\]: 65 outside"),
+    ("knots", [2, 3, 5], r"memory\.law_f32: expected \d+ bytes"),
+    ("law_f32", [0.0], r"memory\.law_f32: expected bin"),
+    ("law_f16", b"\x00" * 3, r"memory\.law_f16: expected \d+ bytes"),
+]
+
+
+@pytest.mark.parametrize(("name", "value", "match"), LAW_ERRORS)
+def test_a_wrong_element_of_the_law(name: str, value: Any, match: str) -> None:
+    obj = wire(WITH_LAW)
+    obj[-1][p.MEMORY_ELEMENTS.index(name)] = value
+    rejects(obj, rf"^{match}")
+
+
+def test_a_law_needs_the_contact_onset_definition() -> None:
+    obj = wire(WITH_LAW)
+    obj[element(ImpedanceMsg, "motion_def")] = 0
+    rejects(obj, r"^memory: a long-memory law needs motion_def 'contact_onset'")
+
+
+def test_a_window_cannot_end_after_its_message_was_stamped() -> None:
+    with pytest.raises(ProtocolError, match=r"^window_end_ns: .* outside \[0, 5\]"):
+        dataclasses.replace(EXAMPLES[ImpedanceMsg], stamp_ns=5, window_end_ns=6)
 
 
 def test_uint64_extremes_of_seq_are_accepted() -> None:
     for seq in (0, p.MAX_SEQ):
-        assert decode(msgpack.packb(mutate(wire(EXAMPLES[ForceMsg]), ("seq",), seq))).seq == seq
-
-
-WRONG_TYPES = [
-    (MotionMsg, ("seq",), 1.0, "seq"),
-    (MotionMsg, ("stamp_ns",), "now", "stamp_ns"),
-    (MotionMsg, ("pos_m",), "abc", "pos_m"),
-    (MotionMsg, ("pos_m",), {"x": 1.0}, "pos_m"),
-    (MotionMsg, ("pos_m",), 0.0, "pos_m"),
-    (MotionMsg, ("pos_m", 0), "0.1", r"pos_m\[0\]"),
-    (MotionMsg, ("pos_m", 0), [0.1], r"pos_m\[0\]"),
-    (MotionMsg, ("pos_m", 0), None, r"pos_m\[0\]"),
-    (MotionMsg, ("grip",), "0.5", "grip"),
-    (MotionMsg, ("clutch",), 1, "clutch"),
-    (MotionMsg, ("held",), None, "held"),
-    (ImpedanceMsg, ("motion_def",), 1, "motion_def"),
-    (ImpedanceMsg, ("axes",), "xyz", "axes"),
-    (ImpedanceMsg, ("axes",), {"x": 1}, "axes"),
-    (ImpedanceMsg, ("axes", 0), [1, 2, 3], r"axes\[0\]"),
-    (ImpedanceMsg, ("axes", 0, "order"), 2.0, r"axes\[0\]\.order"),
-    (ImpedanceMsg, ("axes", 0, "params"), b"\x00" * 6, r"payload"),  # bin is never on the wire
-    (StatusMsg, ("role",), 0, "role"),
-    (StatusMsg, ("rates_hz",), [100.0], "rates_hz"),
-    (StatusMsg, ("rates_hz",), {"": 1.0}, "rates_hz"),
-    (StatusMsg, ("rates_hz",), {"x" * 65: 1.0}, "payload"),  # over the decoder's string limit
-    (StatusMsg, ("rates_hz", "ingest"), "fast", r"rates_hz\['ingest'\]"),
-    (StatusMsg, ("order_histogram", 0), 1.5, r"order_histogram\[0\]"),
-]
-
-
-@pytest.mark.parametrize(("cls", "path", "value", "name"), WRONG_TYPES)
-def test_wrong_type(cls: type[Message], path: tuple[Any, ...], value: Any, name: str) -> None:
-    rejects(mutate(wire(EXAMPLES[cls]), path, value), rf"^{name}")
-
-
-BOOLS_AS_NUMBERS = [
-    (MotionMsg, ("seq",), "seq"),
-    (MotionMsg, ("stamp_ns",), "stamp_ns"),
-    (MotionMsg, ("grip",), "grip"),
-    (MotionMsg, ("pos_m", 2), r"pos_m\[2\]"),
-    (ImpedanceMsg, ("window_end_ns",), "window_end_ns"),
-    (ImpedanceMsg, ("window_s",), "window_s"),
-    (ImpedanceMsg, ("axes", 1, "order"), r"axes\[1\]\.order"),
-    (StatusMsg, ("order_histogram", 0), r"order_histogram\[0\]"),
-    (StatusMsg, ("dropped",), "dropped"),
-    (StatusMsg, ("invalid",), "invalid"),
-]
-
-
-@pytest.mark.parametrize(("cls", "path", "name"), BOOLS_AS_NUMBERS)
-def test_bool_is_not_a_number(cls: type[Message], path: tuple[Any, ...], name: str) -> None:
-    match = rf"^{name}: expected an? (integer|number), got bool"
-    rejects(mutate(wire(EXAMPLES[cls]), path, True), match)
-
-
-WRONG_LENGTHS = [
-    (MotionMsg, "pos_m", [0.0, 0.0]),
-    (MotionMsg, "pos_m", [0.0, 0.0, 0.0, 0.0]),
-    (MotionMsg, "vel_m_s", []),
-    (MotionMsg, "quat_wxyz", [1.0, 0.0, 0.0]),
-    (ForceMsg, "force_n", [0.0] * 6),
-    (ImpedanceMsg, "reference_pos_m", [0.0]),
-    (ImpedanceMsg, "feature_scale", [1.0, 1.0]),
-    (StatusMsg, "order_histogram", [0, 0, 0, 0]),
-    (StatusMsg, "order_histogram", [0] * 6),
-]
-
-
-@pytest.mark.parametrize(("cls", "name", "value"), WRONG_LENGTHS)
-def test_wrong_length(cls: type[Message], name: str, value: list[Any]) -> None:
-    rejects(mutate(wire(EXAMPLES[cls]), (name,), value), rf"^{name}: expected \d+ elements")
-
-
-@pytest.mark.parametrize("count", [0, 2, 4])
-def test_wrong_number_of_axes(count: int) -> None:
-    obj = wire(EXAMPLES[ImpedanceMsg])
-    axes = (obj["axes"] * 2)[:count]
-    rejects(mutate(obj, ("axes",), axes), r"^axes: expected 3 elements")
-
-
-@pytest.mark.parametrize("name", ["support_lo", "support_hi"])
-def test_wrong_support_length(name: str) -> None:
-    obj = mutate(wire(EXAMPLES[ImpedanceMsg]), ("axes", 1, name), [0.0, 0.0])
-    rejects(obj, rf"^axes\[1\]\.{name}: expected 3 elements")
-
-
-@pytest.mark.parametrize(("order", "n_params"), [(1, 6), (2, 3), (3, 6), (5, 14), (2, 0)])
-def test_order_and_params_length_must_agree(order: int, n_params: int) -> None:
-    obj = mutate(wire(EXAMPLES[ImpedanceMsg]), ("axes", 0, "order"), order)
-    obj = mutate(obj, ("axes", 0, "params"), [1.0] * n_params)
-    rejects(obj, rf"^axes\[0\]\.params: expected {3 * order} elements, got {n_params}")
+        obj = wire(EXAMPLES[ForceMsg])
+        obj[2] = seq
+        assert decode(repack(obj)).seq == seq
 
 
 def test_support_lo_above_hi() -> None:
-    obj = mutate(wire(EXAMPLES[ImpedanceMsg]), ("axes", 2, "support_lo", 1), 0.5)
-    obj = mutate(obj, ("axes", 2, "support_hi", 1), 0.1)
-    rejects(obj, r"^axes\[2\]\.support_lo\[1\]: 0\.5 > support_hi\[1\] 0\.1")
+    data = tamper(EXAMPLES[ImpedanceMsg], ("axes", 2, "support_lo", 1), 0.5, (("axes", 2, "support_hi", 1), 0.25))
+    rejects(data, r"^axes\[2\]\.support_lo\[1\]: 0\.5 > support_hi\[1\] 0\.25")
 
 
 def test_force_lo_above_hi() -> None:
-    obj = mutate(wire(EXAMPLES[ImpedanceMsg]), ("axes", 0, "force_lo_n"), 3.0)
-    rejects(obj, r"^axes\[0\]\.force_lo_n: 3\.0 > force_hi_n 2\.0")
+    rejects(tamper(EXAMPLES[ImpedanceMsg], ("axes", 0, "force_lo_n"), 3.0), r"^axes\[0\]\.force_lo_n: 3\.0 > force_hi_n 2\.0")
 
 
 @pytest.mark.parametrize(
     ("path", "value", "match"),
     [
-        (("support_lo", 0), 0.001, r"support_lo\[0\]/support_hi\[0\]: .* does not contain 0"),
-        (("support_hi", 2), -0.1, r"support_lo\[2\]/support_hi\[2\]: .* does not contain 0"),
-        (("force_hi_n",), -0.1, r"force_lo_n/force_hi_n: .* does not contain 0"),
+        (("support_lo", 0), 0.0009765625, r"support_lo\[0\]/support_hi\[0\]: .* does not contain 0"),
+        (("support_hi", 2), -0.125, r"support_lo\[2\]/support_hi\[2\]: .* does not contain 0"),
+        (("force_hi_n",), -0.125, r"force_lo_n/force_hi_n: .* does not contain 0"),
     ],
 )
 def test_ranges_must_contain_zero(path: tuple[Any, ...], value: float, match: str) -> None:
     # A clamp into a range without 0 would render force at rest: the kick-back the model's
     # missing intercept exists to prevent.
-    obj = mutate(wire(EXAMPLES[ImpedanceMsg]), ("axes", 1, *path), value)
-    rejects(obj, rf"^axes\[1\]\.{match}")
-
-
-def test_too_many_rates() -> None:
-    rates = {f"r{i}": 1.0 for i in range(p.MAX_RATES + 1)}
-    rejects(mutate(wire(EXAMPLES[StatusMsg]), ("rates_hz",), rates), r"^rates_hz: 17 entries")
+    rejects(tamper(EXAMPLES[ImpedanceMsg], ("axes", 1, *path), value), rf"^axes\[1\]\.{match}")
 
 
 HOSTILE_PAYLOADS = {
@@ -605,19 +644,21 @@ HOSTILE_PAYLOADS = {
     "invalid utf-8": b"\xa2\xff\xfe",
     "int map key": msgpack.packb({1: 2}),
     "list map key": b"\x81\x91\x01\x01",
-    "ext value": msgpack.packb({"v": msgpack.ExtType(5, b"x")}),
+    "ext value": msgpack.packb([2, msgpack.ExtType(5, b"x")]),
     "timestamp": msgpack.packb(msgpack.Timestamp(1, 0)),
-    "array": msgpack.packb([1, 2]),
+    "empty array": msgpack.packb([]),
+    "header only": msgpack.packb([2]),
     "int": msgpack.packb(1),
     "string": msgpack.packb("motion"),
     "nil": msgpack.packb(None),
-    "bin keys": msgpack.packb({b"v": 1, b"type": b"force"}, use_bin_type=True),
+    "map": msgpack.packb({"v": 2, "type": 3}),
+    "bin": msgpack.packb(b"\x02\x03", use_bin_type=True),
 }
 
 
 @pytest.mark.parametrize("data", HOSTILE_PAYLOADS.values(), ids=HOSTILE_PAYLOADS.keys())
 def test_hostile_payloads(data: bytes) -> None:
-    with pytest.raises(ProtocolError, match=r"^(payload|message|v):"):
+    with pytest.raises(ProtocolError, match=r"^(payload|message|v|type):"):
         decode(data)
 
 
@@ -630,6 +671,15 @@ def test_non_bytes_payload(data: Any) -> None:
 def test_bytearray_and_memoryview_payloads_decode() -> None:
     data = encode(EXAMPLES[ForceMsg])
     assert decode(bytearray(data)) == decode(memoryview(data)) == EXAMPLES[ForceMsg]
+
+
+def test_peek_reads_the_header_of_any_message_and_nothing_else() -> None:
+    for msg in EXAMPLES.values():
+        assert p.peek(encode(msg)) == (msg.TYPE, msg.seq)
+    assert p.peek(tamper(EXAMPLES[ForceMsg], ("force_n", 0), math.nan)) == ("force", 9)  # the body is not checked
+    for data in (b"\xc1", msgpack.packb({"v": 1, "seq": 3}), msgpack.packb([2, 3]), msgpack.packb([2, 3, -1])):
+        with pytest.raises(ProtocolError):
+            p.peek(data)
 
 
 # --- fuzzing: only ProtocolError, and anything returned is finite ---------------------------------
@@ -647,6 +697,37 @@ def decode_or_reject(data: bytes) -> None:
         assert decode(encode(msg)) == msg
 
 
+def all_paths(obj: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+    """Every index/key path into a decoded message, containers and leaves alike."""
+    if isinstance(obj, dict):
+        items = list(obj.items())
+    elif isinstance(obj, list):
+        items = list(enumerate(obj))
+    else:
+        return []
+    paths: list[tuple[Any, ...]] = []
+    for key, value in items:
+        paths.append(prefix + (key,))
+        paths.extend(all_paths(value, prefix + (key,)))
+    return paths
+
+
+DELETE = object()
+
+
+def mutate(obj: Any, path: tuple[Any, ...], value: Any) -> Any:
+    """A deep copy of ``obj`` with the item at ``path`` replaced (or deleted)."""
+    out = copy.deepcopy(obj)
+    parent = out
+    for step in path[:-1]:
+        parent = parent[step]
+    if value is DELETE:
+        del parent[path[-1]]
+    else:
+        parent[path[-1]] = value
+    return out
+
+
 @settings(max_examples=300, deadline=None)
 @given(data=st.binary(max_size=512))
 def test_fuzz_random_bytes(data: bytes) -> None:
@@ -655,16 +736,16 @@ def test_fuzz_random_bytes(data: bytes) -> None:
 
 @settings(max_examples=150, deadline=None)
 @given(
-    data=st.binary(max_size=64),
-    prefix=st.sampled_from([b"\x8b\xa1v\x01", b"\x84\xa1v\x01\xa4type"]),  # map, "v": 1
+    data=st.binary(max_size=96),
+    prefix=st.sampled_from([b"\x97\x02\x01", b"\x99\x02\x02", b"\x9a\x02\x02", b"\x95\x02\x03", b"\x9a\x02\x04"]),
 )
 def test_fuzz_random_bytes_after_a_plausible_header(data: bytes, prefix: bytes) -> None:
     decode_or_reject(prefix + data)
 
 
-@pytest.mark.parametrize("cls", MESSAGE_CLASSES)
-def test_every_prefix_of_a_valid_message_is_rejected(cls: type[Message]) -> None:
-    data = encode(EXAMPLES[cls])
+@pytest.mark.parametrize("msg", [*EXAMPLES.values(), WITH_LAW], ids=lambda m: m.TYPE)
+def test_every_prefix_of_a_valid_message_is_rejected(msg: Message) -> None:
+    data = encode(msg)
     for end in range(len(data)):
         with pytest.raises(ProtocolError):
             decode(data[:end])
@@ -680,16 +761,16 @@ def test_fuzz_truncated_random_messages(msg: Message, data: st.DataObject) -> No
 
 
 @settings(max_examples=1000, deadline=None)
-@given(msg=any_msgs, data=st.data())
-def test_fuzz_one_mutated_field(msg: Message, data: st.DataObject) -> None:
+@given(msg=st.one_of(any_msgs, st.just(WITH_LAW)), data=st.data())
+def test_fuzz_one_mutated_element(msg: Message, data: st.DataObject) -> None:
     obj = wire(msg)
     path = data.draw(st.sampled_from(all_paths(obj)))
     value = data.draw(st.one_of(st.just(DELETE), wire_values))
-    decode_or_reject(msgpack.packb(mutate(obj, path, value)))
+    decode_or_reject(repack(mutate(obj, path, value)))
 
 
 @settings(max_examples=500, deadline=None)
-@given(msg=any_msgs, data=st.data())
+@given(msg=st.one_of(any_msgs, st.just(WITH_LAW)), data=st.data())
 def test_fuzz_flipped_bytes(msg: Message, data: st.DataObject) -> None:
     encoded = bytearray(encode(msg))
     for _ in range(data.draw(st.integers(1, 3))):
@@ -802,3 +883,33 @@ def test_docs_rendering_constants_are_the_reference_leaders() -> None:
                    f"(‖v‖ − {r.velocity_gate_on_m_s * 1e3:g} mm/s) / ({(r.velocity_gate_full_m_s - r.velocity_gate_on_m_s) * 1e3:g} mm/s)"):
         assert phrase in section, phrase
     assert r.gate.value == "presence" and "presence gate (the default)" in section
+
+
+def _doc_tables_after(section: str, heading: str) -> list[list[tuple[str, str]]]:
+    """The (field, length) rows of each table between ``heading`` and the next heading or block."""
+    part = section.split(heading, 1)[1]
+    part = re.split(r"\n(?:Block `|Element `|### |Both kinds)", part, maxsplit=1)[0]
+    tables: list[list[tuple[str, str]]] = []
+    for chunk in re.split(r"\n\s*\n", part):
+        rows = [line for line in chunk.splitlines() if line.startswith("| `")]
+        if rows:
+            tables.append([tuple(cell.strip().strip("`") for cell in row.split("|")[1:3]) for row in rows])
+    return tables
+
+
+def test_docs_block_tables_are_the_layouts_the_code_encodes() -> None:
+    text = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    section = text.split("## 4. Messages", 1)[1].split("## 5.", 1)[0]
+    expected = {
+        "kinematics": [p.MOTION_KINEMATICS], "force_n": [p.FORCE_BLOCK], "model_f32": [p.MODEL_F32, p.axis_f32(4)],
+        "model_f16": [p.AXIS_F16], "law_f32": [p.LAW_F32, p.law_axis_f32(7)], "law_f16": [p.law_axis_f16(7)],
+    }
+    symbolic = {"3·N": 12, "K": 7}  # the lengths the layouts above were built with
+    for block, layouts in expected.items():
+        tables = _doc_tables_after(section, f"Block `{block}`")
+        documented = [[(name, symbolic[n] if n in symbolic else int(n)) for name, n in table] for table in tables]
+        assert documented == [list(layout) for layout in layouts], block
+    for cls in MESSAGE_CLASSES:
+        elements = ", ".join(["2", str(p.TYPE_CODES[cls.TYPE]), "seq", "stamp_ns", *p.ELEMENTS[cls.TYPE]])
+        assert f"`[{elements}]`" in section, cls.TYPE
+    assert f"`[{', '.join(p.MEMORY_ELEMENTS)}]`" in section

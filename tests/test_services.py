@@ -53,7 +53,7 @@ def test_services_exchange_valid_messages_only(services_run) -> None:
     tared = follower["samples"] - int(0.2 * 2000)
     assert tared / 100 - 3 <= sent <= tared / 20 + 3
     assert 0 < received <= sent
-    assert 500 < nbytes / sent < 4000  # one ImpedanceMsg with its long-memory law (about 2 kB)
+    assert 150 < nbytes / sent < 2000  # one ImpedanceMsg with its long-memory law (a few hundred bytes)
     # Every motion message arrives but for the first few, sent while the route was being set up.
     motion_sent = leader["sent"]["nima/left/motion"][0]
     assert motion_sent - 50 <= follower["motion_received"] <= motion_sent

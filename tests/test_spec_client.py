@@ -5,6 +5,9 @@ the spec's renderer reproduces the reference leader's force within 1 mN."""
 from __future__ import annotations
 
 import math
+import re
+import struct
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -13,25 +16,41 @@ import spec_client
 from spec_client import SpecError, SpecLeader, decode
 
 
-def _encode(m: dict) -> bytes:
-    return msgpack.packb(m, use_bin_type=True)
-
-
-MOTION = {"v": 1, "type": "motion", "seq": 3, "stamp_ns": 10, "pos_m": [0.0, 0.0, 0.01], "vel_m_s": [0.0, 0.0, 0.0],
-          "quat_wxyz": [1.0, 0.0, 0.0, 0.0], "grip": 0.5, "clutch": False, "held": True}
+def _motion(pos_m=(0.0, 0.0, 0.01), grip=0.5, quat=(1.0, 0.0, 0.0, 0.0), v=2, code=1, seq=3, clutch=False,
+            held=True, extra=(), block=None) -> bytes:
+    """A motion message built by hand from §3–§4 (not by the reference encoder)."""
+    kinematics = struct.pack("<11f", *pos_m, 0.0, 0.0, 0.0, *quat, grip) if block is None else block
+    return msgpack.packb([v, code, seq, 10, kinematics, clutch, held, *extra], use_bin_type=True)
 
 
 @pytest.mark.parametrize("change", [
-    {"v": 2}, {"type": "force"}, {"extra": 1}, {"grip": math.nan}, {"grip": True}, {"held": 1}, {"pos_m": [0.0, 0.0]},
-    {"pos_m": [11.0, 0.0, 0.0]}, {"quat_wxyz": [0.9, 0.0, 0.0, 0.0]}, {"seq": -1}, {"seq": 1.0},
+    {"v": 1}, {"code": 3}, {"extra": (1,)}, {"grip": math.nan}, {"clutch": 1}, {"held": None},
+    {"block": struct.pack("<10f", *[0.0] * 10)}, {"block": [0.0] * 11}, {"pos_m": (11.0, 0.0, 0.0)},
+    {"quat": (0.9, 0.0, 0.0, 0.0)}, {"seq": -1}, {"seq": 1.0}, {"seq": True},
 ])
 def test_the_spec_decoder_refuses_what_the_spec_refuses(change: dict) -> None:
-    decode(_encode(MOTION), "motion")
+    assert decode(_motion(), "motion")["pos_m"][2] == pytest.approx(0.01)
     with pytest.raises(SpecError):
-        decode(_encode({**MOTION, **change}), "motion")
-    without = {k: v for k, v in MOTION.items() if k != "grip"}
-    with pytest.raises(SpecError, match="missing"):
-        decode(_encode(without))
+        decode(_motion(**change), "motion")
+    with pytest.raises(SpecError, match="elements"):
+        decode(msgpack.packb(msgpack.unpackb(_motion())[:-1]))
+
+
+def test_the_spec_decoder_reads_the_worked_examples_as_the_spec_describes_them() -> None:
+    """The dumps of docs/protocol.md decode, by the spec's client, to the numbers the spec's
+    snippet built them from, and the impedance example renders the spec's own f_z."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    dumps = dict(re.findall(r"^(\w+): \d+ bytes\n((?:[0-9a-f]{4}  .*\n)+)", text.split("## Worked examples", 1)[1], re.M))
+    payload = {name: bytes.fromhex("".join(line[6:] for line in dump.splitlines())) for name, dump in dumps.items()}
+    assert set(payload) == {"motion", "impedance", "force", "status"}
+    motion, force, status = decode(payload["motion"], "motion"), decode(payload["force"]), decode(payload["status"])
+    assert motion["pos_m"] == pytest.approx([0.01, -0.02, -0.0015]) and motion["held"] and not motion["clutch"]
+    assert force["force_n"] == pytest.approx([0.0, 0.0, 0.43]) and status["rates_hz"] == {"render": 1000.0}
+    m = decode(payload["impedance"], "impedance")
+    assert [a["order"] for a in m["axes"]] == [1, 1, 2] and m["stamp_ns"] - m["window_end_ns"] == 3_456_789
+    assert m["axes"][2]["force_hi_n"] >= 0.8 and m["axes"][2]["support_lo"][0] <= -0.002  # rounded outward
+    # §6's example: s = (-1.5 mm, -5 mm/s, 0.02 m/s^2) on z renders 0.43 N.
+    assert spec_client.window_force(m, [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-0.0015, -0.005, 0.02]])[2] == pytest.approx(0.43, abs=1e-6)
 
 
 def _leader_inputs(monkeypatch, method: str, round_trip_s: float, end_s: float):
