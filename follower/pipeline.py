@@ -8,6 +8,7 @@ service does. Messages go out as (kind, encoded bytes) pairs for the caller to p
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Callable
@@ -17,7 +18,7 @@ import numpy as np
 from follower.safety import TipLimits, bounded_target
 from shared import protocol
 from shared.motion import MotionConfig, MotionTracker
-from shared.nima import FeedbackMethod, IdentifyConfig, ImpedanceModel, ModelKind, perceptibly_different
+from shared.nima import FeedbackMethod, IdentifyConfig, ImpedanceModel, ModelKind, laws_differ, perceptibly_different
 from shared.nima.layers import ContactModelIdentifier
 
 
@@ -51,6 +52,11 @@ class FollowerConfig:
     jnd_floor_n: float = 0.05
     keepalive_s: float = 0.05
     """Below the leader's 0.1 s staleness limit, so a quiet link never fades the force."""
+    law_refresh_s: float = 0.1
+    """With ``publish="change"``, a model whose long-memory law the leader would not feel as
+    different from the last law sent in full names that one (``law_seq``) instead of carrying
+    its own; a law goes out in full again at least this often, so a lost one is replaced before
+    the leader's staleness limit. 0: every model carries its law."""
     force_hz: float = 1000.0
     """Rate of the measured-force stream (DFR)."""
     stale_command_s: float = 0.1
@@ -68,6 +74,8 @@ class FollowerConfig:
         object.__setattr__(self, "motion_source", MotionSource(self.motion_source))
         if self.publish not in ("fixed", "change"):
             raise ValueError(f"publish must be fixed or change, got {self.publish!r}")
+        if not (self.law_refresh_s >= 0 and math.isfinite(self.law_refresh_s)):
+            raise ValueError(f"law_refresh_s must be >= 0, got {self.law_refresh_s}")
         for name in ("publish_hz", "force_hz", "stale_command_s", "tare_s", "keepalive_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
@@ -133,6 +141,8 @@ class FollowerPipeline:
         self.last_model: ImpedanceModel | None = None
         self._sent_model: ImpedanceModel | None = None
         self._sent_t_s = -np.inf
+        self._full_law: tuple[int, float, ImpedanceModel] | None = None
+        """The last model sent with its law in full: its seq, its time and the model."""
         self.counters = FollowerCounters()
 
     # -- inputs
@@ -257,11 +267,27 @@ class FollowerPipeline:
         # One clock reading: the window's end is the model's newest sample, never after the stamp.
         stamp_ns = self._stamp_ns(t_s)
         window_end_ns = max(stamp_ns - max(int(round((t_s - model.window_end_s) * 1e9)), 0), 0)
-        msg = protocol.impedance_msg(model, seq=self._model_seq, stamp_ns=stamp_ns, window_end_ns=window_end_ns)
+        law_seq, rendered = self._law_reference(t_s, model)
+        msg = protocol.impedance_msg(model, seq=self._model_seq, stamp_ns=stamp_ns, window_end_ns=window_end_ns, law_seq=law_seq)
+        data = protocol.encode(msg)
+        if model.memory is not None and law_seq is None:
+            self._full_law = (self._model_seq, t_s, model)
         self._model_seq += 1
         self.counters.published += 1
-        self._sent_model, self._sent_t_s = model, t_s
-        return protocol.encode(msg)
+        self._sent_model, self._sent_t_s = rendered, t_s  # what the leader renders: the change rule's reference
+        return data
+
+    def _law_reference(self, t_s: float, model: ImpedanceModel) -> tuple[int | None, ImpedanceModel]:
+        """The seq of the last law sent in full if this model may name it instead of carrying its
+        own (the leader would not feel the difference, and it is recent), and the model the leader
+        will then render."""
+        cfg = self.config
+        if model.memory is None or self._full_law is None or cfg.publish != "change" or cfg.law_refresh_s <= 0:
+            return None, model
+        seq, sent_s, full = self._full_law
+        if t_s - sent_s >= cfg.law_refresh_s or laws_differ(model, full, cfg.jnd_fraction, cfg.jnd_floor_n):
+            return None, model
+        return seq, replace(model, memory=full.memory)
 
 
 def _ns(t_s: float) -> int:

@@ -157,6 +157,7 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
     status_pub = session.declare_publisher(status_key)
     meter = RateMeter()
     next_status, status_seq, histogram = 0.0, 0, [0] * 5
+    status_sent = [0, 0]  # messages, bytes
     sent = {kind: [0, 0] for kind in publishers}
     token = session.liveliness().declare_token(keys.alive(config.arm, "follower"))
     record_t, record_measured, record_true, record_target = [], [], [], []
@@ -195,6 +196,8 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
                 status_pub.put(status)
                 rec.sent(time.monotonic(), status_key, status)
                 status_seq += 1
+                status_sent[0] += 1
+                status_sent[1] += len(status)
             # A paced rig's step waits for the sensor: one sample per pass keeps commands fresh.
             due = samples + 1 if rig.paced else int(t * rig.rate_hz)
             while samples < due:
@@ -244,7 +247,8 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
             rec.close()
             if config.record:  # written on failure too: a recording up to the fault
                 _save_recording(config.record, record_t, record_measured, record_true if knows_truth else None, record_target)
-    return {"elapsed_s": clock.now_s(), "samples": samples, "sent": {keys.impedance(config.arm): sent["impedance"], keys.force(config.arm): sent["force"]},
+    return {"elapsed_s": clock.now_s(), "samples": samples, "sent": {keys.impedance(config.arm): sent["impedance"], keys.force(config.arm): sent["force"],
+                                                                  status_key: status_sent},
             "motion_received": inbox.received, "motion_invalid": pipeline.motion_filter.invalid,
             "motion_dropped": pipeline.motion_filter.dropped_out_of_order, "motion_accepted": pipeline.motion_filter.accepted,
             "leader_restarts": pipeline.motion_filter.restarts,

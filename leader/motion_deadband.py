@@ -13,7 +13,10 @@ perceptual deadband coding of haptic data, IEEE TSP 2008; the IEEE 1918.1.1 fami
   so a still hand never makes the arm hold).
 
 The follower holds the last command between messages. ``position_m = 0`` turns the deadband
-off: every sample is sent.
+off: every sample is sent. By default (``when="law"``) it applies only while the model the
+leader renders carries a long-memory law: that is the configuration the lab measures its cost
+for as below 5 % of contact error, whereas the thesis' window alone, identified against these
+commands, loses up to 10 % at zero delay.
 """
 
 from __future__ import annotations
@@ -26,8 +29,11 @@ import numpy as np
 
 @dataclass(frozen=True)
 class DeadbandConfig:
-    position_m: float = 0.0
+    position_m: float = 1e-4
     """0: off, send every tick."""
+    when: str = "law"
+    """``law``: only while the model in use carries a long-memory law (and never for DFR, which
+    has no model); ``always``: whatever the leader renders."""
     velocity_fraction: float = 0.1
     velocity_floor_m_s: float = 0.002
     angle_rad: float = math.radians(0.5)
@@ -39,6 +45,8 @@ class DeadbandConfig:
             value = getattr(self, name)
             if not (value >= 0 and math.isfinite(value)):
                 raise ValueError(f"motion deadband: {name} must be >= 0, got {value}")
+        if self.when not in ("law", "always"):
+            raise ValueError(f"motion deadband: when must be law or always, got {self.when!r}")
         if not (0 < self.keepalive_s < 0.1):
             raise ValueError(f"motion deadband: keepalive_s must be in (0, 0.1) s, below the follower's "
                              f"staleness limit, got {self.keepalive_s}")
@@ -56,9 +64,11 @@ class MotionDeadband:
         """Samples not sent, since start."""
 
     def should_send(self, t_s: float, pos_m: np.ndarray, vel_m_s: np.ndarray, quat_wxyz: np.ndarray, grip: float,
-                    clutch: bool, held: bool) -> bool:
-        """Whether this sample goes out; when it does, it becomes the reference of the next."""
-        if not self.config.enabled:  # off: nothing to compare, nothing to keep
+                    clutch: bool, held: bool, law: bool = True) -> bool:
+        """Whether this sample goes out; when it does, it becomes the reference of the next.
+        ``law``: the model the leader renders carries a long-memory law."""
+        if not self.config.enabled or (self.config.when == "law" and not law):  # off: every sample
+            self._sent = None
             return True
         sample = (t_s, np.array(pos_m, dtype=float), np.array(vel_m_s, dtype=float), np.array(quat_wxyz, dtype=float),
                   float(grip), bool(clutch), bool(held))

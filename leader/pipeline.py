@@ -35,7 +35,8 @@ class LeaderConfig:
     base frame, forces turned back and multiplied by the adjustable gain. None: the handle's
     frame is the follower's base frame, at scale 1 (the simulated console)."""
     deadband: DeadbandConfig = field(default_factory=DeadbandConfig)
-    """Which motion samples are sent (``leader.motion_deadband``); off by default: every tick."""
+    """Which motion samples are sent (``leader.motion_deadband``): by default 0.1 mm, while the
+    model in use carries a long-memory law; every tick otherwise."""
     camera_quat_wxyz: tuple[float, float, float, float] | None = None
     """The laparoscope's orientation in the follower's base frame (camera axes: x right, y down
     in the image, z along the optical axis). None: the neutral camera, whose view is the device
@@ -67,6 +68,8 @@ class LeaderPipeline:
         self.renderer = ForceRenderer(config.render)
         self.tracker = MotionTracker(config.motion)
         self.impedance_filter = protocol.SequenceFilter()
+        self.laws = protocol.LawBook()
+        """The last long-memory law received in full, for models that name it (``law_seq``)."""
         self.force_filter = protocol.SequenceFilter()
         self.model: ImpedanceModel | None = None
         self._model_received_s = -np.inf
@@ -94,8 +97,13 @@ class LeaderPipeline:
         if self._follower_gone:  # its sender's token went: a late model would undo the fade
             self.from_lost_follower["impedance"] += 1
             return
+        restarts = self.impedance_filter.restarts
         msg = self.impedance_filter.receive(data, protocol.ImpedanceMsg)
+        if self.impedance_filter.restarts != restarts:
+            self.laws.reset()  # a restarted follower's seq numbers name other messages
         if msg is not None:
+            msg = self.laws.complete(msg)
+        if msg is not None:  # None: not newer, invalid, or naming a law whose message was lost
             self.model, self._model_received_s = protocol.impedance_model(msg), t_s
             self.model_stamp_ns = msg.stamp_ns
             for n in self.model.orders:
@@ -152,7 +160,8 @@ class LeaderPipeline:
         self.force_n = force
         self.device_force_n = force if self.mapping is None else self.mapping.map_force(force, self.camera_rot)
         grip = float(np.clip(state.grip, 0.0, 1.0))
-        if not self.deadband.should_send(t_s, pos_m, vel_m_s, state.quat_wxyz, grip, not state.held, bool(state.held)):
+        law = self.model is not None and self.model.memory is not None
+        if not self.deadband.should_send(t_s, pos_m, vel_m_s, state.quat_wxyz, grip, not state.held, bool(state.held), law):
             return self.device_force_n, None
         msg = protocol.MotionMsg(seq=self._seq, stamp_ns=self._stamp_ns(t_s), pos_m=pos_m, vel_m_s=vel_m_s,
                                  quat_wxyz=state.quat_wxyz, grip=grip, clutch=not state.held, held=bool(state.held))

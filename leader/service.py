@@ -45,8 +45,9 @@ class LeaderServiceConfig:
     """How long to wait for the follower's liveliness token before starting."""
     render: RenderConfig = field(default_factory=RenderConfig)
     deadband: DeadbandConfig = field(default_factory=DeadbandConfig)
-    """Which motion samples are sent (``leader.motion_deadband``): off by default, every tick;
-    e.g. ``--set deadband.position_m=0.0001`` sends a sample when the hand moved 0.1 mm."""
+    """Which motion samples are sent (``leader.motion_deadband``): by default a sample when the
+    hand moved 0.1 mm, while the model in use carries a long-memory law, and every tick otherwise;
+    ``--set deadband.position_m=0`` sends every tick always."""
     scenario: str = "peg-transfer"
     """What the simulated operator does with the ``sim`` handle (``nima_app.scenario.SCENARIOS``):
     ``peg-transfer`` (the thesis' task) or ``press-and-hold`` (press on the tissue, then hold
@@ -92,6 +93,7 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     status_pub = session.declare_publisher(status_key)
     meter = RateMeter()
     next_status, status_seq = 0.0, 0
+    status_sent = [0, 0]  # messages, bytes
     token = session.liveliness().declare_token(keys.alive(config.arm, "leader"))
     deadline = time.monotonic() + config.wait_follower_s
     while not presence.alive.wait(0.05) and time.monotonic() < deadline and not stop.is_set():
@@ -166,6 +168,8 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
                 status_pub.put(status)
                 rec.sent(now, status_key, status)
                 status_seq += 1
+                status_sent[0] += 1
+                status_sent[1] += len(status)
             if config.record:
                 rec_t.append(time.monotonic())
                 rec_force.append(pipeline.force_n)  # follower frame, comparable with the follower's record
@@ -185,9 +189,10 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     return {
         "elapsed_s": clock.now_s() - start,
         "loop": clock.stats(),
-        "sent": {keys.motion(config.arm): sent},
+        "sent": {keys.motion(config.arm): sent, status_key: status_sent},
         "received": {keys.impedance(config.arm): [impedance.received, impedance.bytes], keys.force(config.arm): [force.received, force.bytes]},
         "invalid": pipeline.impedance_filter.invalid + pipeline.force_filter.invalid,
+        "law_missing": pipeline.laws.missing,
         "dropped": pipeline.impedance_filter.dropped_out_of_order + pipeline.force_filter.dropped_out_of_order,
         "accepted": {keys.impedance(config.arm): pipeline.impedance_filter.accepted, keys.force(config.arm): pipeline.force_filter.accepted},
         "latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None, "p99": float(np.percentile(lat, 99)) if lat.size else None},

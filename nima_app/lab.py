@@ -51,7 +51,8 @@ class LabConfig:
     world: WorldConfig = field(default_factory=WorldConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     deadband: DeadbandConfig = field(default_factory=DeadbandConfig)
-    """Which motion samples the leader sends (off by default: every tick)."""
+    """Which motion samples the leader sends: by default 0.1 mm while the model has a long-memory
+    law (``nima+memory``, ``memory``), every tick otherwise."""
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
     device: SimDeviceConfig = field(default_factory=SimDeviceConfig)
     hand: HandConfig = field(default_factory=HandConfig)

@@ -94,6 +94,7 @@ def run_monitor(session, config: MonitorConfig, stop: threading.Event | None = N
     motion = model = measured = None
     last_counts = dict.fromkeys(names, 0)
     logged = 0
+    laws = protocol.LawBook()
     rec.log("scene/tissue", rr.Boxes3D(centers=[[0.0, 0.0, -0.01]], half_sizes=[[0.06, 0.06, 0.01]], colors=[[200, 120, 120]]), static=True)
     rec.log("scene/trocar", rr.Points3D([RCM_M], radii=0.004, colors=[[80, 80, 80]]), static=True)
     try:
@@ -107,13 +108,18 @@ def run_monitor(session, config: MonitorConfig, stop: threading.Event | None = N
                     newest = sample.payload.to_bytes()
                     gaps[name].observe(newest)  # every sample counted; only the newest logged
                     received[name] += 1
-                if newest is None:
+                    if name == "impedance":  # every model read: a later one may name this one's law
+                        try:
+                            completed = laws.complete(protocol.decode(newest, protocol.ImpedanceMsg))
+                        except protocol.ProtocolError:
+                            continue
+                        if completed is not None:
+                            model = protocol.impedance_model(completed)
+                if newest is None or name == "impedance":
                     continue
                 try:
                     if name == "motion":
                         motion = protocol.decode(newest, protocol.MotionMsg)
-                    elif name == "impedance":
-                        model = protocol.impedance_model(protocol.decode(newest, protocol.ImpedanceMsg))
                     else:
                         measured = protocol.decode(newest, protocol.ForceMsg)
                 except protocol.ProtocolError:

@@ -156,7 +156,8 @@ def summarize(result: dict, duration_s: float, round_trip_s: float = 0.0) -> dic
         elapsed = max(result[side]["elapsed_s"], 1e-9)
         for key, (count, nbytes) in result[side]["sent"].items():
             rates[key] = {"msgs_per_s": count / elapsed, "bytes_per_s": nbytes / elapsed}
-    return {"duration_s": duration_s, "keys": rates, "render": render,
+    total_kbit_s = sum(r["bytes_per_s"] for r in rates.values()) * 8e-3
+    return {"duration_s": duration_s, "keys": rates, "total_kbit_s": total_kbit_s, "render": render,
             "max_force_n": float(np.max(np.linalg.norm(leader["rendered_n"], axis=1))) if len(t) else 0.0,
             "max_true_force_n": float(np.max(np.linalg.norm(follower["true_n"], axis=1))) if len(follower["true_n"]) else 0.0,
             "leader_loop": result["leader"]["loop"],
@@ -184,7 +185,8 @@ def run_services_demo(duration_s: float = 10.0, method: str = "nima", seed: int 
             print(f"{arm}: impedance {c['impedance_received']}/{c['impedance_sent']} received/sent, motion "
                   f"{c['motion_received']}/{c['motion_sent']}: {'no crosstalk' if c['apart'] else 'CROSSTALK'}")
         for key, r in summary["keys"].items():
-            print(f"  {key:24s} {r['msgs_per_s']:8.1f} msg/s {r['bytes_per_s'] / 1e3:8.1f} kB/s")
+            print(f"  {key:26s} {r['msgs_per_s']:8.1f} msg/s {r['bytes_per_s'] / 1e3:8.1f} kB/s")
+        print(f"  both directions, payloads: {summary['total_kbit_s']:.0f} kbit/s")
         print("  rendering MAE [N] (released: against zero): " + ", ".join(f"{p} {v['mae_n']:.3f}" for p, v in summary["render"].items() if v["mae_n"] is not None))
         loop = summary["leader_loop"]
         print(f"  leader loop: period p50 {loop['period_p50_ms']:.3f} ms, p99 {loop['period_p99_ms']:.3f} ms, overruns {loop['overruns']}")

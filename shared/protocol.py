@@ -23,6 +23,7 @@ smallest feature scale stays below 1e90 N, far from float64 overflow, before the
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -404,10 +405,14 @@ class ImpedanceMsg(Message):
     feature_scale: tuple[float, float, float]
     axes: tuple[AxisModel, AxisModel, AxisModel]
     memory: MemoryLaw | None = None
-    """The long-memory law rendered beneath the polynomial, an optional key: absent when the
-    model has none (the thesis' NIMA and IMA send exactly the messages they always did). With a
-    law, ``motion_def`` must be "contact_onset". A receiver that does not know the key rejects
-    the message as an unknown field, so no receiver renders half a model."""
+    """The long-memory law rendered beneath the polynomial: None when the model has none (the
+    thesis' NIMA and IMA) or when ``law_seq`` names it. With a law, ``motion_def`` must be
+    "contact_onset"."""
+    law_seq: int | None = None
+    """Instead of the law itself: the ``seq`` of the earlier message on this key that carried the
+    law this model renders (the follower sends a law in full only when it changed by a felt
+    amount, or after a refresh period). A receiver that does not hold that message's law must
+    not apply this model."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -418,6 +423,12 @@ class ImpedanceMsg(Message):
         _set(self, "motion_def", _choice("motion_def", self.motion_def, MOTION_DEFS))
         if self.memory is not None and self.motion_def != "contact_onset":
             raise ProtocolError(f"memory: a long-memory law needs motion_def 'contact_onset', got {self.motion_def!r}")
+        if self.law_seq is not None:
+            if self.memory is not None:
+                raise ProtocolError("law_seq: a message carries its law or names an earlier one, not both")
+            _set(self, "law_seq", _integer("law_seq", self.law_seq, 0, self.seq - 1))
+            if self.motion_def != "contact_onset":
+                raise ProtocolError(f"law_seq: a long-memory law needs motion_def 'contact_onset', got {self.motion_def!r}")
         _set(self, "increment_s", _real("increment_s", self.increment_s, 0.0, MAX_INCREMENT_S))
         reference = _vector("reference_pos_m", self.reference_pos_m, 3, MAX_POS_M)
         _set(self, "reference_pos_m", reference)
@@ -537,7 +548,7 @@ MOTION_ELEMENTS = ("kinematics", "clutch", "held")
 MOTION_KINEMATICS: Layout = (("pos_m", 3), ("vel_m_s", 3), ("quat_wxyz", 4), ("grip", 1))  # float32
 FORCE_ELEMENTS = ("force_n",)
 FORCE_BLOCK: Layout = (("force_n", 3),)  # float32
-IMPEDANCE_ELEMENTS = ("window_age_ns", "motion_def", "orders", "model_f32", "model_f16")  # then "memory", optional
+IMPEDANCE_ELEMENTS = ("window_age_ns", "motion_def", "orders", "model_f32", "model_f16")  # then the law, optional
 MODEL_F32: Layout = (("window_s", 1), ("increment_s", 1), ("reference_pos_m", 3), ("feature_scale", 3))  # then each axis'
 
 
@@ -642,6 +653,8 @@ def _body(msg: Message) -> list[Any]:
             law16 += _flat(axis, law_axis_f16(len(axis.force_n)))
         body.append([law.in_contact, law.normal_axis, int(law.normal_sign), [len(a.force_n) for a in law.axes],
                      _pack_block(law32, "f32"), _pack_block(law16, "f16")])
+    elif msg.law_seq is not None:
+        body.append(msg.law_seq)
     return body
 
 
@@ -729,14 +742,16 @@ def _impedance_from_wire(head: dict[str, Any], elements: list[Any]) -> Impedance
         params, at32 = _fields(f32, at32, axis_f32(order))
         ranges, at16 = _fields(f16, at16, AXIS_F16)
         axes.append(_prefixed(f"axes[{i}]", AxisModel, order=order, **params, **ranges))
-    memory = _memory_from_wire(rest[0]) if rest else None
+    law: dict[str, Any] = {}
+    if rest:  # the law itself, or the seq of the message that carried it
+        law = {"law_seq": rest[0]} if isinstance(rest[0], int) and not isinstance(rest[0], bool) else {"memory": _memory_from_wire(rest[0])}
     return ImpedanceMsg(**head, window_end_ns=head["stamp_ns"] - age, motion_def=motion_def, **fields32,
-                        axes=tuple(axes), memory=memory)
+                        axes=tuple(axes), **law)
 
 
 def _memory_from_wire(obj: Any) -> MemoryLaw:
     if not isinstance(obj, list):
-        raise ProtocolError(f"memory: expected an array, got {type(obj).__name__}")
+        raise ProtocolError(f"memory: expected an array (a law) or an integer (law_seq), got {type(obj).__name__}")
     if len(obj) != len(MEMORY_ELEMENTS):
         raise ProtocolError(f"memory: expected {len(MEMORY_ELEMENTS)} elements, got {len(obj)}")
     in_contact, normal_axis, normal_sign, knots, law_f32, law_f16 = obj
@@ -842,10 +857,42 @@ class SequenceFilter:
         self.last_seq = self.last_stamp_ns = None
 
 
+class LawBook:
+    """Receiver side of ``law_seq``: the newest long-memory law received in full, by its message's
+    ``seq``, so that a model naming it can be completed.
+
+    One per impedance key, fed only with messages its ``SequenceFilter`` accepted (so in
+    ``seq`` order); ``reset`` with the filter, when the sender restarted, because a restarted
+    sender's seq numbers name other messages.
+    """
+
+    def __init__(self) -> None:
+        self.seq: int | None = None
+        self.law: MemoryLaw | None = None
+        self.missing = 0
+        """Models not applied because their law was not held (its message was lost)."""
+
+    def complete(self, msg: ImpedanceMsg) -> ImpedanceMsg | None:
+        """``msg`` with its law in place, or None when it names a law this book does not hold."""
+        if msg.memory is not None:
+            self.seq, self.law = msg.seq, msg.memory
+            return msg
+        if msg.law_seq is None:
+            return msg
+        if msg.law_seq == self.seq:
+            return dataclasses.replace(msg, memory=self.law, law_seq=None)
+        self.missing += 1
+        return None
+
+    def reset(self) -> None:
+        self.seq = self.law = None
+
+
 # --- the identified model on the wire -----------------------------------------------------------
 
 
-def impedance_msg(model: nima.ImpedanceModel, seq: int, stamp_ns: int, window_end_ns: int) -> ImpedanceMsg:
+def impedance_msg(model: nima.ImpedanceModel, seq: int, stamp_ns: int, window_end_ns: int,
+                  law_seq: int | None = None) -> ImpedanceMsg:
     """The wire form of an identified model (raises ProtocolError if it is not sendable).
 
     Its floats are rounded to the wire's precision. A support beyond the float16 range is
@@ -866,7 +913,8 @@ def impedance_msg(model: nima.ImpedanceModel, seq: int, stamp_ns: int, window_en
                       force_hi_n=a.force_hi_n, fit_rmse_n=min(a.fit_rmse_n, MAX_FIT_RMSE_N))
             for a in model.axes
         ),
-        memory=None if model.memory is None else MemoryLaw(
+        law_seq=law_seq,
+        memory=None if model.memory is None or law_seq is not None else MemoryLaw(
             anchor_m=model.memory.anchor_m, in_contact=model.memory.in_contact, normal_axis=model.memory.normal_axis,
             normal_sign=model.memory.normal_sign, contact_n=model.memory.contact_n, place_m=model.memory.place_m,
             axes=tuple(MemoryAxis(first_knot_m=a.first_knot_m, knot_spacing_m=a.spacing_m, force_n=a.force_n,
@@ -877,7 +925,10 @@ def impedance_msg(model: nima.ImpedanceModel, seq: int, stamp_ns: int, window_en
 
 
 def impedance_model(msg: ImpedanceMsg) -> nima.ImpedanceModel:
-    """The model a received ``ImpedanceMsg`` describes, ready for ``nima.ForceRenderer``."""
+    """The model a received ``ImpedanceMsg`` describes, ready for ``nima.ForceRenderer``; a
+    message naming its law by ``law_seq`` is completed by a ``LawBook`` first."""
+    if msg.law_seq is not None:
+        raise ValueError("the message names its law (law_seq): complete it with a LawBook first")
     return nima.ImpedanceModel(
         axes=tuple(
             nima.AxisModel(a.order, np.array(a.params), np.array(a.support_lo), np.array(a.support_hi),

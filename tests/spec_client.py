@@ -155,7 +155,7 @@ def _memory(x):
     return m
 
 
-def _impedance(e, stamp_ns):
+def _impedance(e, stamp_ns, seq):
     age, motion_def, orders, model_f32, model_f16, *law = e
     m = {"window_end_ns": stamp_ns - _int("window_age_ns", age, 0, stamp_ns)}
     m["motion_def"] = ("increment", "contact_onset")[_int("motion_def", motion_def, 0, 1)]
@@ -179,7 +179,10 @@ def _impedance(e, stamp_ns):
     if law:
         if m["motion_def"] != "contact_onset":
             raise SpecError("memory: needs motion_def contact_onset")
-        m["memory"] = _memory(law[0])
+        if isinstance(law[0], int) and not isinstance(law[0], bool):
+            m["law_seq"] = _int("law_seq", law[0], 0, seq - 1)
+        else:
+            m["memory"] = _memory(law[0])
     return m
 
 
@@ -234,7 +237,7 @@ def decode(payload: bytes, expected_type: str | None = None) -> dict:
     if kind == "motion":
         return {**header, **_motion(rest)}
     if kind == "impedance":
-        return {**header, **_impedance(rest, stamp_ns)}
+        return {**header, **_impedance(rest, stamp_ns, header["seq"])}
     if kind == "force":
         return {**header, **_force(rest)}
     return {**header, **_status(rest)}
@@ -305,6 +308,7 @@ class SpecLeader:
 
     def __init__(self):
         self.model, self.received_s, self.last_seq = None, -math.inf, -1
+        self.law_seq, self.law = None, None
         self.f = [0.0, 0.0, 0.0]
         self.t = None
         self.p = self.v = self.a = None
@@ -316,8 +320,16 @@ class SpecLeader:
             m = decode(payload, "impedance")
         except SpecError:
             return
-        if m["seq"] > self.last_seq:
-            self.model, self.received_s, self.last_seq = m, t_s, m["seq"]
+        if m["seq"] <= self.last_seq:
+            return
+        self.last_seq = m["seq"]
+        if "memory" in m:  # §5: keep the newest law received in full, with its message's seq
+            self.law_seq, self.law = m["seq"], m["memory"]
+        if "law_seq" in m:
+            if m["law_seq"] != self.law_seq:
+                return  # its law was lost: the model is not applied
+            m = {**m, "memory": self.law}
+        self.model, self.received_s = m, t_s
 
     def _differentiate(self, t, p):
         if self.p is None:

@@ -18,8 +18,19 @@ def _send(band: MotionDeadband, t: float, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.
 
 
 def test_off_sends_every_sample() -> None:
-    band = MotionDeadband(DeadbandConfig())
+    band = MotionDeadband(DeadbandConfig(position_m=0.0))
     assert all(_send(band, k * 1e-3) for k in range(100)) and band.suppressed == 0
+
+
+def test_by_default_it_applies_only_while_the_model_has_a_law() -> None:
+    band = MotionDeadband(DeadbandConfig())
+    assert all(band.should_send(k * 1e-3, np.zeros(3), np.zeros(3), np.array(QUAT), 0.0, False, True, law=False)
+               for k in range(100))
+    sent = [k for k in range(100, 200) if _send(band, k * 1e-3)]
+    assert sent == [100, 150], "with a law: the first sample, then the keep-alive"
+    always = MotionDeadband(DeadbandConfig(when="always"))
+    assert [k for k in range(100) if always.should_send(k * 1e-3, np.zeros(3), np.zeros(3), np.array(QUAT), 0.0,
+                                                        False, True, law=False)] == [0, 50]
 
 
 def test_a_still_hand_sends_only_the_keep_alive() -> None:
@@ -73,7 +84,7 @@ def test_in_the_lab_the_arm_never_holds_for_want_of_a_command(monkeypatch) -> No
         return original(self, t_s)
 
     monkeypatch.setattr(fp.FollowerPipeline, "requested_target", watched)
-    run = run_lab(LabConfig(deadband=DeadbandConfig(position_m=1e-4)), PegTransfer(end_s=3.0, release_s=2.9))
+    run = run_lab(LabConfig(deadband=DeadbandConfig(position_m=1e-4, when="always")), PegTransfer(end_s=3.0, release_s=2.9))
     assert stale == []
     sent, ticks = run.counters["to_follower"]["sent"], len(run.leader_t_s)
     assert 20 * 3.0 - 2 <= sent <= 0.4 * ticks

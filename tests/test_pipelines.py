@@ -443,3 +443,49 @@ def test_the_leader_counts_the_orders_of_the_models_it_accepts() -> None:
     leader.on_impedance(0.05, _impedance(1, 0.05))  # out of order: dropped, not counted
     leader.on_impedance(0.06, b"\x00junk")  # invalid: not counted
     assert leader.order_histogram == [9, 0, 0, 0, 0]
+
+
+def test_a_model_naming_a_lost_law_is_not_applied() -> None:
+    """The follower names an unchanged law by the seq of the message that carried it; when that
+    message was lost, the leader keeps the model it had (and its staleness clock) and counts it."""
+    from dataclasses import replace as dc_replace
+
+    from tests.test_protocol import LAW
+
+    leader = LeaderPipeline(LeaderConfig())
+    with_law = dc_replace(protocol.impedance_msg(_spring_model(), seq=1, stamp_ns=10**9, window_end_ns=10**9),
+                          motion_def="contact_onset", memory=LAW)
+    leader.on_impedance(0.0, protocol.encode(with_law))
+    first = leader.model
+    assert first is not None and first.memory is not None
+    naming_lost = dc_replace(with_law, seq=3, stamp_ns=2 * 10**9, memory=None, law_seq=2)  # seq 2 never arrived
+    leader.on_impedance(0.05, protocol.encode(naming_lost))
+    assert leader.model is first and leader.laws.missing == 1
+    naming_held = dc_replace(naming_lost, seq=4, law_seq=1)
+    leader.on_impedance(0.06, protocol.encode(naming_held))
+    assert leader.model is not first and leader.model.memory is not None and leader.laws.missing == 1
+
+
+def test_in_the_lab_the_follower_names_unchanged_laws_and_the_leader_completes_them(monkeypatch) -> None:
+    import leader.pipeline as lp
+    from nima_app.lab import LabConfig, run_lab
+    from nima_app.scenario import PegTransfer
+
+    received, leaders = [], []
+    on_impedance = lp.LeaderPipeline.on_impedance
+
+    def spy(self, t_s, data):
+        received.append(protocol.decode(data, protocol.ImpedanceMsg))
+        leaders.append(self)
+        return on_impedance(self, t_s, data)
+
+    monkeypatch.setattr(lp.LeaderPipeline, "on_impedance", spy)
+    run_lab(LabConfig(method="nima+memory"), PegTransfer(end_s=4.0, release_s=3.5))
+    named = [m for m in received if m.law_seq is not None]
+    full = {m.seq for m in received if m.memory is not None}
+    assert len(named) > 20 and len(full) > 5
+    assert all(m.law_seq in full for m in named), "every named law was sent in full"
+    # A lost law is replaced within the refresh period (plus at most one keep-alive interval).
+    stamps = np.array([m.stamp_ns for m in received if m.memory is not None]) * 1e-9
+    assert np.max(np.diff(stamps)) <= 0.1 + 0.05 + 0.011
+    assert leaders[-1].laws.missing == 0  # a loss-free link: every model applied

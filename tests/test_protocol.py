@@ -40,7 +40,7 @@ from shared.protocol import (
     decode,
     encode,
 )
-from tests.wire_tools import element, locate, repack, tamper, wire
+from tests.wire_tools import element, repack, tamper, wire
 
 MESSAGE_CLASSES = (MotionMsg, ImpedanceMsg, ForceMsg, StatusMsg)
 FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -913,3 +913,52 @@ def test_docs_block_tables_are_the_layouts_the_code_encodes() -> None:
         elements = ", ".join(["2", str(p.TYPE_CODES[cls.TYPE]), "seq", "stamp_ns", *p.ELEMENTS[cls.TYPE]])
         assert f"`[{elements}]`" in section, cls.TYPE
     assert f"`[{', '.join(p.MEMORY_ELEMENTS)}]`" in section
+
+
+# --- a law named by law_seq -------------------------------------------------------------------
+
+
+def naming(seq: int, law_seq: int) -> ImpedanceMsg:
+    return dataclasses.replace(WITH_LAW, seq=seq, memory=None, law_seq=law_seq)
+
+
+def test_a_model_naming_its_law_is_one_integer_on_the_wire() -> None:
+    msg = naming(20, 8)
+    obj = wire(msg)
+    assert obj[-1] == 8 and decode(encode(msg)) == msg
+    assert len(encode(msg)) < len(encode(WITH_LAW)) - 100
+
+
+@pytest.mark.parametrize(("change", "match"), [
+    ({"law_seq": 20}, r"^law_seq: 20 outside \[0, 19\]"),
+    ({"law_seq": -1}, r"^law_seq: -1 outside"),
+    ({"law_seq": True}, r"^law_seq: expected an integer, got bool"),
+    ({"law_seq": 3, "memory": LAW}, r"^law_seq: a message carries its law or names an earlier one, not both"),
+    ({"law_seq": 3, "motion_def": "increment"}, r"^law_seq: a long-memory law needs motion_def 'contact_onset'"),
+])
+def test_a_bad_law_seq_is_refused(change: dict, match: str) -> None:
+    with pytest.raises(ProtocolError, match=match):
+        dataclasses.replace(naming(20, 8), **change)
+    if "memory" not in change and not isinstance(change["law_seq"], bool):
+        obj = wire(naming(20, 8))
+        obj[-1] = change["law_seq"]
+        if "motion_def" in change:
+            obj[element(ImpedanceMsg, "motion_def")] = 0
+        rejects(obj, match)
+
+
+def test_a_law_book_completes_a_model_naming_the_law_it_holds_and_no_other() -> None:
+    book = p.LawBook()
+    assert book.complete(naming(9, 8)) is None and book.missing == 1  # its law was never seen
+    full = dataclasses.replace(WITH_LAW, seq=10)
+    assert book.complete(full) is full
+    completed = book.complete(naming(11, 10))
+    assert completed is not None and completed.memory == LAW and completed.law_seq is None and completed.seq == 11
+    assert p.impedance_model(completed).memory is not None
+    assert book.complete(naming(12, 9)) is None and book.missing == 2  # names a law that was lost
+    without = EXAMPLES[ImpedanceMsg]
+    assert book.complete(without) is without  # a model without a law needs none
+    book.reset()
+    assert book.complete(naming(13, 10)) is None
+    with pytest.raises(ValueError, match="LawBook"):
+        p.impedance_model(naming(13, 10))

@@ -117,4 +117,4 @@ def test_every_message_the_services_send_is_one_the_spec_accepts(tmp_path) -> No
                     seen[key] = seen.get(key, 0) + 1
     assert {"nima/left/motion", "nima/left/impedance", "nima/left/status/leader", "nima/left/status/follower"} <= set(seen)
     assert seen["nima/left/impedance"] > 50 and seen["nima/left/motion"] > 1000
-    assert spec_client.VERSION == 1
+    assert spec_client.VERSION == 2

@@ -40,14 +40,16 @@ def perceptibly_different(new: ImpedanceModel, old: ImpedanceModel | None, jnd_f
     probes = _support_probes(new)
     if _felt(window_force_batch(new, probes), window_force_batch(old, probes), jnd_fraction, floor_n):
         return True
-    return _laws_differ(new, old, jnd_fraction, floor_n)
+    return laws_differ(new, old, jnd_fraction, floor_n)
 
 
 def _felt(f_new: np.ndarray, f_old: np.ndarray, jnd_fraction: float, floor_n: float) -> bool:
     return bool(np.any(np.abs(f_new - f_old) > np.maximum(jnd_fraction * np.abs(f_old), floor_n)))
 
 
-def _laws_differ(new: ImpedanceModel, old: ImpedanceModel, jnd_fraction: float, floor_n: float) -> bool:
+def laws_differ(new: ImpedanceModel, old: ImpedanceModel, jnd_fraction: float = 0.08, floor_n: float = 0.05) -> bool:
+    """Whether the leader would feel ``old``'s long-memory law replaced by ``new``'s (the law
+    alone; ``perceptibly_different`` covers the window too)."""
     a, b = new.memory, old.memory
     if a is None or b is None:
         return (a is None) != (b is None)
