@@ -128,7 +128,7 @@ def test_link_cut_for_two_seconds_recovers_by_itself(tmp_path) -> None:
     assert np.all(force[down] == 0.0)  # faded out while the follower was unreachable
     assert force[back].max() > 0.2  # and renders again once it is back
     assert np.all(np.isfinite(force)) and force.max() <= render.max_force_n
-    assert 0.5 * OUTAGE_S * 1000 < motion_lost < motion_sent  # ~1 kHz motion lost while down, counted
+    assert 0.5 * OUTAGE_S * 20 < motion_lost < motion_sent  # motion lost while down (at least the deadband's 20 Hz keep-alive), counted
     assert models_received < models_sent
     assert lead["invalid"] == 0 and f["motion_invalid"] == 0
 
