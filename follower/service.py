@@ -16,6 +16,8 @@ fades its force out, and the error propagates to the caller.
 
 from __future__ import annotations
 
+import math
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -44,6 +46,12 @@ class FollowerServiceConfig:
     seed: int = 0
     duration_s: float | None = None
     """Stop after this long (None: until stopped)."""
+    loop_spin_s: float = 0.0
+    """The last part of each loop period spent polling the clock instead of asleep
+    (``LoopClock.spin_s``; ``bench/bench_loop.py`` measures it)."""
+    switch_interval_s: float | None = None
+    """``sys.setswitchinterval`` for the service's process: how long a thread may hold the GIL
+    while another waits for it (Python's default 5 ms; None leaves it)."""
     record: str | None = None
     """Write the measured and true tip forces and the arm's targets to this .npz file at exit
     (the arrays the summaries compare)."""
@@ -132,7 +140,11 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
                                                     publish=config.publish),
                                 extractor,
                                 stamp_ns=lambda _t: time.time_ns())
-    clock = LoopClock(1e-3)
+    # A paced rig's loop runs at its sensor's rate, which its health is judged against.
+    paced_hz = rig.rate_hz if rig.paced and math.isfinite(rig.rate_hz) and rig.rate_hz > 0 else None
+    if config.switch_interval_s is not None:
+        sys.setswitchinterval(config.switch_interval_s)
+    clock = LoopClock(1.0 / paced_hz if paced_hz else 1e-3, spin_s=0.0 if paced_hz else config.loop_spin_s)
     # Commands are stamped on arrival in the rig's time base, so staleness compares like with like.
     arrival_s = time.monotonic if rig.paced else clock.now_s
     inbox = Inbox()
@@ -190,6 +202,7 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
             if t >= next_status:  # health at 2 Hz, outside the sample loop
                 next_status = t + 0.5
                 meter.set_total("loop", clock.ticks, 0)
+                meter.set_total("loop_late", clock.late_ticks, 0)  # ticks late by over 10 %, per second
                 state = "estop" if pipeline.estopped else "holding" if pipeline.requested_target(rig.t_s) is None else "ok"
                 status = status_message(status_seq, time.time_ns(), "follower", state, meter.rates(t), histogram,
                                         pipeline.motion_filter.dropped_out_of_order, pipeline.motion_filter.invalid)

@@ -9,6 +9,7 @@ sequence filters reset for the restarted follower. ``finally`` zeroes the device
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections import deque
@@ -43,6 +44,12 @@ class LeaderServiceConfig:
     ``nima replay`` shows it."""
     wait_follower_s: float = 20.0
     """How long to wait for the follower's liveliness token before starting."""
+    loop_spin_s: float = 0.0
+    """The last part of each loop period spent polling the clock instead of asleep
+    (``LoopClock.spin_s``; ``bench/bench_loop.py`` measures it)."""
+    switch_interval_s: float | None = None
+    """``sys.setswitchinterval`` for the service's process: how long a thread may hold the GIL
+    while another waits for it (Python's default 5 ms; None leaves it)."""
     render: RenderConfig = field(default_factory=RenderConfig)
     deadband: DeadbandConfig = field(default_factory=DeadbandConfig)
     """Which motion samples are sent (``leader.motion_deadband``): by default a sample when the
@@ -71,7 +78,9 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     if config.method not in ("nima", "ima", "dfr"):
         raise ValueError(f"method must be nima, ima or dfr, got {config.method!r}")
     method = FeedbackMethod.DFR if config.method == "dfr" else FeedbackMethod.NIMA
-    clock = LoopClock(1e-3)
+    if config.switch_interval_s is not None:
+        sys.setswitchinterval(config.switch_interval_s)
+    clock = LoopClock(1e-3, spin_s=config.loop_spin_s)
     pipeline = LeaderPipeline(LeaderConfig(method=method, render=config.render, hand_eye=config.hand_eye, deadband=config.deadband,
                                            camera_quat_wxyz=config.camera_quat_wxyz), stamp_ns=lambda _t: time.time_ns())
     impedance, force = Latest(), Latest()
@@ -160,6 +169,7 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
                 meter.set_total("impedance_in", impedance.received, impedance.bytes)
                 meter.set_total("force_in", force.received, force.bytes)
                 meter.set_total("loop", clock.ticks, 0)
+                meter.set_total("loop_late", clock.late_ticks, 0)  # ticks late by over 10 %, per second
                 fresh = pipeline.model is not None or method is FeedbackMethod.DFR
                 status = status_message(status_seq, time.time_ns(), "leader", "estop" if pipeline.estopped else "ok" if fresh and presence.alive.is_set() else "stale",
                                         meter.rates(t), pipeline.order_histogram,

@@ -194,6 +194,7 @@ def cmd_follower(args: argparse.Namespace) -> int:
         except RigError as exc:  # a device failed; the arm was told to hold and everything closed
             print(f"nima follower: error: {exc}", file=sys.stderr)
             return 1
+    _warn_if_degraded("follower", stats)
     _write_stats(args, stats)
     return 0
 
@@ -246,8 +247,18 @@ def cmd_leader(args: argparse.Namespace) -> int:
         except TimeoutError as exc:
             print(f"nima leader: error: {exc}", file=sys.stderr)
             return 1
+    _warn_if_degraded("leader", stats)
     _write_stats(args, stats)
     return 0
+
+
+def _warn_if_degraded(role: str, stats: dict) -> None:
+    """A loop that fell short of its rate says so on stderr: its figures are not this setup's."""
+    loop = stats["loop"]
+    if loop["degraded"]:
+        print(f"nima {role}: warning: the {loop['target_hz']:.0f} Hz loop was degraded "
+              f"({'; '.join(loop['degraded_reasons'])}); figures from this run do not stand for the setup",
+              file=sys.stderr)
 
 
 def _write_stats(args: argparse.Namespace, stats: dict) -> None:

@@ -20,6 +20,7 @@ from typing import Callable
 import numpy as np
 
 from nima_app.metrics import phase_stats
+from shared.realtime import LATE_FRACTION
 from nima_app.scenario import PHASES, PegTransfer
 
 
@@ -157,10 +158,12 @@ def summarize(result: dict, duration_s: float, round_trip_s: float = 0.0) -> dic
         for key, (count, nbytes) in result[side]["sent"].items():
             rates[key] = {"msgs_per_s": count / elapsed, "bytes_per_s": nbytes / elapsed}
     total_kbit_s = sum(r["bytes_per_s"] for r in rates.values()) * 8e-3
-    return {"duration_s": duration_s, "keys": rates, "total_kbit_s": total_kbit_s, "render": render,
+    degraded = {f"{side} loop: {reason}" for side in ("leader", "follower") for reason in result[side]["loop"]["degraded_reasons"]}
+    return {"duration_s": duration_s, "keys": rates, "total_kbit_s": total_kbit_s,
+            "degraded": bool(degraded), "degraded_reasons": sorted(degraded), "render": render,
             "max_force_n": float(np.max(np.linalg.norm(leader["rendered_n"], axis=1))) if len(t) else 0.0,
             "max_true_force_n": float(np.max(np.linalg.norm(follower["true_n"], axis=1))) if len(follower["true_n"]) else 0.0,
-            "leader_loop": result["leader"]["loop"],
+            "leader_loop": result["leader"]["loop"], "follower_loop": result["follower"]["loop"],
             "latency_ms": result["leader"]["latency_ms"], "invalid": result["leader"]["invalid"] + result["follower"]["motion_invalid"]}
 
 
@@ -188,8 +191,14 @@ def run_services_demo(duration_s: float = 10.0, method: str = "nima", seed: int 
             print(f"  {key:26s} {r['msgs_per_s']:8.1f} msg/s {r['bytes_per_s'] / 1e3:8.1f} kB/s")
         print(f"  both directions, payloads: {summary['total_kbit_s']:.0f} kbit/s")
         print("  rendering MAE [N] (released: against zero): " + ", ".join(f"{p} {v['mae_n']:.3f}" for p, v in summary["render"].items() if v["mae_n"] is not None))
-        loop = summary["leader_loop"]
-        print(f"  leader loop: period p50 {loop['period_p50_ms']:.3f} ms, p99 {loop['period_p99_ms']:.3f} ms, overruns {loop['overruns']}")
+        for side in ("leader", "follower"):
+            loop = summary[f"{side}_loop"]
+            print(f"  {side} loop: {loop['rate_hz']:.0f} Hz of {loop['target_hz']:.0f}, period p50 {loop['period_p50_ms']:.3f} ms, "
+                  f"p99 {loop['period_p99_ms']:.3f} ms, max {loop['period_max_ms']:.1f} ms, {loop['late_ticks']} ticks late "
+                  f"by over {LATE_FRACTION:.0%}")
+        if summary["degraded"]:
+            print(f"nima demo: warning: {arm}: degraded run ({'; '.join(summary['degraded_reasons'])}): its figures do "
+                  "not stand for this setup", file=sys.stderr)
         lat = summary["latency_ms"]
         if lat["p50"] is not None:
             print(f"  impedance publish -> apply: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms "

@@ -19,17 +19,23 @@ import numpy as np
 
 
 class LoopClock:
-    def __init__(self, period_s: float, history: int = 120_000) -> None:
+    def __init__(self, period_s: float, history: int = 120_000, spin_s: float = 0.0) -> None:
         """``history``: how many of the latest periods the statistics cover (2 min at 1 kHz),
-        kept in a preallocated ring so that a loop's memory stays flat however long it runs."""
+        kept in a preallocated ring so that a loop's memory stays flat however long it runs.
+        ``spin_s``: the last part of each wait spent polling the clock instead of asleep (the
+        kernel wakes a sleeper late by tens of µs, more on a busy host); 0 sleeps throughout."""
         self.period_s = period_s
+        self.spin_s = spin_s
         self._start = time.monotonic()
         self._next = self._start
         self._last: float | None = None
+        self._first = self._start
         self._periods_s = np.empty(history)
         self._count = 0
         self.overruns = 0
         self.ticks = 0
+        self.late_ticks = 0
+        """Periods longer than ``LATE_FRACTION`` over the target, since start."""
 
     @property
     def start_monotonic_s(self) -> float:
@@ -45,7 +51,10 @@ class LoopClock:
         self._next += self.period_s
         delay = self._next - time.monotonic()
         if delay > 0:
-            time.sleep(delay)
+            if delay > self.spin_s:
+                time.sleep(delay - self.spin_s)
+            while self.spin_s and time.monotonic() < self._next:
+                pass
         elif -delay > self.period_s:
             self.overruns += 1
             self._next = time.monotonic()  # do not try to catch up with a burst of ticks
@@ -55,9 +64,13 @@ class LoopClock:
         """Count a tick paced by something else (a device that blocks until its next sample) and
         return its time: the period statistics then describe that pacing."""
         now = time.monotonic()
-        if self._last is not None:
-            self._periods_s[self._count % len(self._periods_s)] = now - self._last
+        if self._last is None:
+            self._first = now
+        else:
+            period = now - self._last
+            self._periods_s[self._count % len(self._periods_s)] = period
             self._count += 1
+            self.late_ticks += period > (1.0 + LATE_FRACTION) * self.period_s
         self._last = now
         self.ticks += 1
         return now - self._start
@@ -72,11 +85,41 @@ class LoopClock:
         return np.concatenate([self._periods_s[i:], self._periods_s[:i]])
 
     def stats(self) -> dict:
+        """The loop's health: achieved rate against the target, period percentiles and maximum
+        [ms] over the history, late ticks and overruns since start, and whether it was
+        ``degraded`` (``loop_health``), with the reasons."""
         periods = self.periods_s * 1e3
-        if periods.size == 0:
-            return {"period_p50_ms": None, "period_p99_ms": None, "overruns": self.overruns, "ticks": self.ticks}
-        return {"period_p50_ms": float(np.percentile(periods, 50)), "period_p99_ms": float(np.percentile(periods, 99)),
-                "overruns": self.overruns, "ticks": self.ticks}
+        elapsed = (self._last - self._first) if self._last is not None else 0.0  # from the first tick
+        out = {"target_hz": 1.0 / self.period_s, "rate_hz": (self.ticks - 1) / elapsed if elapsed > 0 else None,
+               "period_p50_ms": None, "period_p99_ms": None, "period_max_ms": None,
+               "late_ticks": self.late_ticks, "overruns": self.overruns, "ticks": self.ticks}
+        if periods.size:
+            out.update(period_p50_ms=float(np.percentile(periods, 50)), period_p99_ms=float(np.percentile(periods, 99)),
+                       period_max_ms=float(periods.max()))
+        reasons = loop_health(out)
+        out["degraded"], out["degraded_reasons"] = bool(reasons), reasons
+        return out
+
+
+LATE_FRACTION = 0.1
+"""A tick is late when its period exceeds the target by more than this fraction."""
+MIN_RATE_FRACTION = 0.95
+"""A loop that achieves less than this fraction of its target rate is degraded."""
+MAX_P99_PERIODS = 2.0
+"""A loop whose period p99 exceeds this many target periods is degraded."""
+
+
+def loop_health(stats: dict) -> list[str]:
+    """Why a loop's figures do not stand for what it should achieve: an achieved rate below
+    ``MIN_RATE_FRACTION`` of the target, or a period p99 over ``MAX_P99_PERIODS`` periods. Empty
+    for a healthy loop (and for one too short to judge)."""
+    reasons = []
+    target, rate, p99 = stats["target_hz"], stats.get("rate_hz"), stats.get("period_p99_ms")
+    if rate is not None and rate < MIN_RATE_FRACTION * target:
+        reasons.append(f"achieved {rate:.0f} Hz, {100 * rate / target:.0f} % of its {target:.0f} Hz target")
+    if p99 is not None and p99 > MAX_P99_PERIODS * 1e3 / target:
+        reasons.append(f"period p99 {p99:.2f} ms, over {MAX_P99_PERIODS:g} periods of {1e3 / target:.2f} ms")
+    return reasons
 
 
 class _Mailbox:

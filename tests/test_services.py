@@ -127,3 +127,16 @@ def test_two_arms_run_side_by_side_without_crosstalk(tmp_path) -> None:
         rendered = np.load(results[arm]["paths"]["leader.npz"])["rendered_n"]
         assert np.all(np.isfinite(rendered)) and np.max(np.linalg.norm(rendered, axis=1)) <= 8.0 + 1e-9
         assert (tmp_path / arm / "follower.npz").exists()
+
+
+def test_the_summary_says_whether_the_run_was_degraded(services_run) -> None:
+    """Whatever the host did to this run, the summary carries the loops' verdict with its
+    reasons, consistent with the loop statistics it comes from (a starved run is never passed
+    off as a good one)."""
+    result, summary = services_run
+    for side in ("leader", "follower"):
+        loop = result[side]["loop"]
+        assert loop["ticks"] > 0 and 0 < loop["rate_hz"] and loop["late_ticks"] <= loop["ticks"]
+        assert loop["degraded"] == bool(loop["degraded_reasons"])
+    reasons = sorted(f"{side} loop: {r}" for side in ("leader", "follower") for r in result[side]["loop"]["degraded_reasons"])
+    assert summary["degraded"] == bool(reasons) and summary["degraded_reasons"] == reasons
