@@ -24,7 +24,9 @@ smallest feature scale stays below 1e90 N, far from float64 overflow, before the
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -112,30 +114,45 @@ def _integer(name: str, value: Any, lo: int, hi: int) -> int:
     return value
 
 
-_F16_INF = np.float16(np.inf)
+_F32, _F16, _U16 = struct.Struct("<f"), struct.Struct("<e"), struct.Struct("<H")
 
 
 def _round(value: float, precision: str) -> float:
-    """``value`` rounded to what its wire block carries.
+    """``value`` rounded to what its wire block carries (inf beyond the format's range).
 
     "f32": nearest float32. "f16": nearest float16. "f16-" / "f16+": the float16 at or below /
     at or above (a range's low / high end rounded outward, so it only grows and still holds 0).
     """
-    if precision == "f32":
-        return float(np.float32(value))
-    half = np.float16(value)
-    if precision == "f16-" and float(half) > value:
-        half = np.nextafter(half, -_F16_INF)
-    elif precision == "f16+" and float(half) < value:
-        half = np.nextafter(half, _F16_INF)
-    return float(half)
+    try:
+        if precision == "f32":
+            return _F32.unpack(_F32.pack(value))[0]
+        half = _F16.unpack(_F16.pack(value))[0]
+    except OverflowError:
+        return math.copysign(math.inf, value)
+    if (precision == "f16-" and half > value) or (precision == "f16+" and half < value):
+        half = _f16_step(half, up=precision == "f16+")
+    return half
+
+
+def _f16_step(half: float, up: bool) -> float:
+    """The float16 next to ``half`` towards +inf (``up``) or -inf."""
+    if half == 0.0:
+        return 2.0**-24 if up else -(2.0**-24)  # the smallest subnormals
+    bits = _U16.unpack(_F16.pack(half))[0]
+    bits += 1 if (half > 0) == up else -1  # the magnitude grows away from zero, shrinks towards it
+    return _F16.unpack(_U16.pack(bits))[0]
+
+
+@functools.lru_cache(maxsize=256)
+def _bound(value: float, precision: str) -> float:
+    return _round(value, precision.rstrip("+-"))
 
 
 def _real(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False, precision: str = "f32") -> float:
     """A finite float rounded to its wire ``precision`` (see ``_round``), in [lo, hi] or (lo, hi].
 
-    The range is checked on the rounded value against the bounds rounded the same way, so that
-    a value accepted when a message is built is accepted again when it is decoded.
+    The range is checked on the rounded value against the bounds rounded to nearest the same
+    way, so that a value accepted when a message is built is accepted again when it is decoded.
     """
     if isinstance(value, (bool, np.bool_)) or not isinstance(
         value, (int, float, np.integer, np.floating)
@@ -147,10 +164,8 @@ def _real(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False,
         raise ProtocolError(f"{name}: {_show(value)} is too large for a float64") from None
     if not math.isfinite(value):
         raise ProtocolError(f"{name}: non-finite value {value}")
-    with np.errstate(over="ignore"):
-        rounded = _round(value, precision)
-        nearest = precision.rstrip("+-")
-        lo_w, hi_w = _round(lo, nearest), _round(hi, nearest)
+    rounded = _round(value, precision)
+    lo_w, hi_w = _bound(lo, precision), _bound(hi, precision)
     if not (lo_w <= rounded <= hi_w) or (lo_open and rounded == lo_w):
         interval = f"({lo}, {hi}]" if lo_open else f"[{lo}, {hi}]"
         raise ProtocolError(f"{name}: {value if math.isinf(rounded) else rounded} outside {interval}")
