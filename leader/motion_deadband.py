@@ -15,8 +15,8 @@ perceptual deadband coding of haptic data, IEEE TSP 2008; the IEEE 1918.1.1 fami
 The follower holds the last command between messages. ``position_m = 0`` turns the deadband
 off: every sample is sent. By default (``when="law"``) it applies only while the model the
 leader renders carries a long-memory law: that is the configuration the lab measures its cost
-for as below 5 % of contact error, whereas the thesis' window alone, identified against these
-commands, loses up to 10 % at zero delay.
+for as −1.2 … +5.2 % of contact error (below 5 % in 11 of 12 seed and round-trip cases),
+whereas the thesis' window alone, identified against these commands, loses 8–10 % at zero delay.
 """
 
 from __future__ import annotations
