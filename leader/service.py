@@ -21,7 +21,7 @@ from leader.devices.omega import OmegaConfig
 from leader.mapping import HandEyeConfig
 from leader.motion_deadband import DeadbandConfig
 from leader.pipeline import LeaderConfig, LeaderPipeline
-from shared import keys
+from shared import keys, protocol
 from shared.files import save_npz
 from shared.nima import FeedbackMethod, RenderConfig
 from shared.presence import Presence
@@ -83,7 +83,8 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     clock = LoopClock(1e-3, spin_s=config.loop_spin_s)
     pipeline = LeaderPipeline(LeaderConfig(method=method, render=config.render, hand_eye=config.hand_eye, deadband=config.deadband,
                                            camera_quat_wxyz=config.camera_quat_wxyz), stamp_ns=lambda _t: time.time_ns())
-    impedance, force = Latest(), Latest()
+    # Newest only, but a model carrying a law is kept until taken: later ones may only name it.
+    impedance, force = Latest(keep=protocol.carries_law), Latest()
     impedance_seq = SeqGaps()  # every sample as it arrives: the loop keeps only the newest
 
     def on_impedance(sample) -> None:
@@ -138,12 +139,12 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
             if presence.take_back():
                 pipeline.on_follower_back()
                 rec.event(now, "follower_back")
-            item = impedance.take()
-            if item is not None:
+            items = impedance.take_all()
+            for item in items:
                 rec.received(now, impedance_key, item[1])
                 pipeline.on_impedance(item[0] - start, item[1])  # its age counts from its arrival
-                if pipeline.model_stamp_ns is not None:
-                    latency_ms.append((time.time_ns() - pipeline.model_stamp_ns) / 1e6)
+            if items and pipeline.model_stamp_ns is not None:
+                latency_ms.append((time.time_ns() - pipeline.model_stamp_ns) / 1e6)
             item = force.take()
             if item is not None:
                 rec.received(now, force_key, item[1])

@@ -872,6 +872,18 @@ class SequenceFilter:
         self.last_seq = self.last_stamp_ns = None
 
 
+def carries_law(data: bytes) -> bool:
+    """Whether a payload looks like an impedance message that carries its long-memory law in full
+    (its tenth element is an array): a cheap look, no validation, for a mailbox deciding what it
+    must not drop. Anything unreadable is False."""
+    try:
+        obj = msgpack.unpackb(data, raw=False, **_UNPACK_LIMITS)
+    except Exception:  # noqa: BLE001 - not msgpack: certainly not a law
+        return False
+    return (isinstance(obj, list) and len(obj) == len(HEADER) + len(IMPEDANCE_ELEMENTS) + 1
+            and obj[1] == TYPE_CODES["impedance"] and isinstance(obj[-1], list))
+
+
 class LawBook:
     """Receiver side of ``law_seq``: the newest long-memory law received in full, by its message's
     ``seq``, so that a model naming it can be completed.

@@ -14,6 +14,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 
@@ -145,25 +146,44 @@ class _Mailbox:
 class Latest(_Mailbox):
     """The newest (arrival time, payload) a callback put, taken at most once."""
 
-    def __init__(self) -> None:
+    def __init__(self, keep: Callable[[bytes], bool] | None = None) -> None:
+        """``keep``: payloads that a newer one must not push out before the loop took them; the
+        newest such is kept beside the newest payload (an impedance message that carries a
+        long-memory law which later ones only name)."""
         super().__init__()
         self._item: tuple[float, bytes] | None = None
+        self._kept: tuple[float, bytes] | None = None
+        self._keep = keep
 
     def _pending(self) -> int:
-        return int(self._item is not None)
+        return int(self._item is not None) + int(self._kept is not None)
 
     def put(self, arrival_s: float, payload: bytes) -> None:
         with self._lock:
-            self.dropped += self._item is not None
+            if self._item is not None:
+                if self._keep is not None and self._keep(self._item[1]):
+                    self.dropped += self._kept is not None
+                    self._kept = self._item
+                else:
+                    self.dropped += 1
             self._item = (arrival_s, payload)
             self.received += 1
             self.bytes += len(payload)
 
     def take(self) -> tuple[float, bytes] | None:
+        """The newest payload (a kept one is left for ``take_all``)."""
         with self._lock:
             item, self._item = self._item, None
             self.taken += item is not None
             return item
+
+    def take_all(self) -> list[tuple[float, bytes]]:
+        """The kept payload, if any, then the newest: in arrival order."""
+        with self._lock:
+            items = [x for x in (self._kept, self._item) if x is not None]
+            self._kept = self._item = None
+            self.taken += len(items)
+            return items
 
 
 class Inbox(_Mailbox):

@@ -29,6 +29,28 @@ def test_latest_counts_each_payload_replaced_before_the_loop_took_it() -> None:
     assert latest.counts() == {"received": 4, "dropped": 2, "taken": 1, "pending": 1}
 
 
+def test_latest_keeps_a_law_until_the_loop_took_it() -> None:
+    """Two models between two ticks: the one carrying a law is not pushed out by the one naming it."""
+    from dataclasses import replace
+
+    from tests.test_protocol import WITH_LAW
+
+    full = protocol.encode(replace(WITH_LAW, seq=10))
+    naming = [protocol.encode(replace(WITH_LAW, seq=s, memory=None, law_seq=10)) for s in (11, 12)]
+    assert protocol.carries_law(full) and not protocol.carries_law(naming[0]) and not protocol.carries_law(b"\xc1")
+    latest = Latest(keep=protocol.carries_law)
+    for i, payload in enumerate((full, *naming)):
+        latest.put(float(i), payload)
+    assert latest.take_all() == [(0.0, full), (2.0, naming[1])]  # the law, then the newest
+    assert latest.counts() == {"received": 3, "dropped": 1, "taken": 2, "pending": 0}
+    latest.put(3.0, full)
+    latest.put(4.0, protocol.encode(replace(WITH_LAW, seq=13)))  # a newer law replaces the kept one
+    latest.put(5.0, naming[0])
+    assert [t for t, _ in latest.take_all()] == [4.0, 5.0]
+    assert latest.counts() == {"received": 6, "dropped": 2, "taken": 4, "pending": 0}
+    assert latest.take_all() == [] and latest.take() is None
+
+
 def _motion(seq: int) -> bytes:
     return protocol.encode(protocol.MotionMsg(seq=seq, stamp_ns=1, pos_m=(0, 0, 0), vel_m_s=(0, 0, 0), quat_wxyz=(1, 0, 0, 0),
                                               grip=1.0, clutch=False, held=True))
