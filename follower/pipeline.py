@@ -18,7 +18,7 @@ import numpy as np
 from follower.safety import TipLimits, bounded_target
 from shared import protocol
 from shared.motion import MotionConfig, MotionTracker
-from shared.nima import FeedbackMethod, IdentifyConfig, ImpedanceModel, ModelKind, laws_differ, perceptibly_different
+from shared.nima import FeedbackMethod, IdentifyConfig, ImpedanceModel, ModelKind, change_felt, laws_differ
 from shared.nima.layers import ContactModelIdentifier
 
 
@@ -246,10 +246,11 @@ class FollowerPipeline:
         if t_s >= self._next_model_s:
             self._next_model_s += 1.0 / cfg.publish_hz * max(1, int((t_s - self._next_model_s) * cfg.publish_hz) + 1)
             model = self._identify()
-            if (cfg.publish == "fixed" or t_s - self._sent_t_s >= cfg.keepalive_s
-                    or perceptibly_different(model, self._sent_model, cfg.jnd_fraction, cfg.jnd_floor_n)):
+            due = cfg.publish == "fixed" or t_s - self._sent_t_s >= cfg.keepalive_s
+            felt = None if due else change_felt(model, self._sent_model, cfg.jnd_fraction, cfg.jnd_floor_n)
+            if due or felt is not None:
                 try:
-                    out.append(("impedance", self._encode_model(t_s, model)))
+                    out.append(("impedance", self._encode_model(t_s, model, law_felt=True if felt == "law" else None)))
                 except protocol.ProtocolError:  # nothing the wire refuses is sent: the leader fades
                     self.counters.unsendable += 1
         return out
@@ -263,11 +264,12 @@ class FollowerPipeline:
         self.counters.models += 1
         return model
 
-    def _encode_model(self, t_s: float, model: ImpedanceModel) -> bytes:
+    def _encode_model(self, t_s: float, model: ImpedanceModel, law_felt: bool | None = None) -> bytes:
+        """``law_felt``: the change rule already found the law felt against the last one sent."""
         # One clock reading: the window's end is the model's newest sample, never after the stamp.
         stamp_ns = self._stamp_ns(t_s)
         window_end_ns = max(stamp_ns - max(int(round((t_s - model.window_end_s) * 1e9)), 0), 0)
-        law_seq, rendered = self._law_reference(t_s, model)
+        law_seq, rendered = self._law_reference(t_s, model, law_felt)
         msg = protocol.impedance_msg(model, seq=self._model_seq, stamp_ns=stamp_ns, window_end_ns=window_end_ns, law_seq=law_seq)
         data = protocol.encode(msg)
         if model.memory is not None and law_seq is None:
@@ -277,15 +279,19 @@ class FollowerPipeline:
         self._sent_model, self._sent_t_s = rendered, t_s  # what the leader renders: the change rule's reference
         return data
 
-    def _law_reference(self, t_s: float, model: ImpedanceModel) -> tuple[int | None, ImpedanceModel]:
+    def _law_reference(self, t_s: float, model: ImpedanceModel, law_felt: bool | None) -> tuple[int | None, ImpedanceModel]:
         """The seq of the last law sent in full if this model may name it instead of carrying its
         own (the leader would not feel the difference, and it is recent), and the model the leader
-        will then render."""
+        will then render. When the last model sent renders that law, the change rule's verdict on
+        the law (``law_felt``), when it reached one, is this comparison's."""
         cfg = self.config
         if model.memory is None or self._full_law is None or cfg.publish != "change" or cfg.law_refresh_s <= 0:
             return None, model
         seq, sent_s, full = self._full_law
-        if t_s - sent_s >= cfg.law_refresh_s or laws_differ(model, full, cfg.jnd_fraction, cfg.jnd_floor_n):
+        if law_felt is not None and (self._sent_model is None or self._sent_model.memory is not full.memory):
+            law_felt = None  # the verdict was against another law
+        if t_s - sent_s >= cfg.law_refresh_s or law_felt or (
+                law_felt is None and laws_differ(model, full, cfg.jnd_fraction, cfg.jnd_floor_n)):
             return None, model
         return seq, replace(model, memory=full.memory)
 

@@ -624,17 +624,13 @@ def _unpack_block(name: str, data: Any, dtype: str, count: int, what: str) -> li
 
 
 def _fields(values: list[float], start: int, layout: Layout) -> tuple[dict[str, Any], int]:
-    """The fields of ``layout`` read from ``values`` at ``start``: scalars alone, vectors as lists."""
+    """The fields of ``layout`` read from ``values`` at ``start``: a length of 1 is a scalar, any
+    other a list (every array field is longer: 3·order parameters, 2 or more knots)."""
     out: dict[str, Any] = {}
     for name, n in layout:
-        out[name] = values[start] if n == 1 and name not in _VECTOR_FIELDS else values[start:start + n]
+        out[name] = values[start] if n == 1 else values[start:start + n]
         start += n
     return out, start
-
-
-_VECTOR_FIELDS = frozenset({"params", "force_n", "damping_n_s_m"})
-"""Fields that are arrays even when a layout gives them one element (never, today, but a ForceMsg's
-``force_n`` and a law's knots are arrays by type, not by count)."""
 
 
 def _counts(name: str, value: Any, lo: int, hi: int) -> tuple[int, int, int]:
@@ -649,7 +645,7 @@ def _body(msg: Message) -> list[Any]:
     if isinstance(msg, MotionMsg):
         return [_pack_block(_flat(msg, MOTION_KINEMATICS), "f32"), msg.clutch, msg.held]
     if isinstance(msg, ForceMsg):
-        return [_pack_block(msg.force_n, "f32")]
+        return [_pack_block(_flat(msg, FORCE_BLOCK), "f32")]
     if isinstance(msg, StatusMsg):
         return [msg.role, msg.state, dict(msg.rates_hz), list(msg.order_histogram), msg.dropped, msg.invalid]
     assert isinstance(msg, ImpedanceMsg)
@@ -813,7 +809,8 @@ def decode(data: bytes, expected_type: type[Message] | None = None) -> Message:
         fields32, _ = _fields(kinematics, 0, MOTION_KINEMATICS)
         return MotionMsg(**head, **fields32, clutch=elements[1], held=elements[2])
     if cls is ForceMsg:
-        return ForceMsg(**head, force_n=_unpack_block("force_n", elements[0], "f32", 3, "a force"))
+        fields32, _ = _fields(_unpack_block("force_n", elements[0], "f32", _size(FORCE_BLOCK), "a force"), 0, FORCE_BLOCK)
+        return ForceMsg(**head, **fields32)
     if cls is StatusMsg:
         return StatusMsg(**head, **dict(zip(STATUS_ELEMENTS, elements)))
     header = Message(**head)  # the header's own checks first: the window's age is bounded by the stamp

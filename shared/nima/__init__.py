@@ -25,7 +25,7 @@ Everything public is importable from ``shared.nima`` itself.
 """
 
 from shared.motion import MotionDefinition
-from shared.nima.change import laws_differ, perceptibly_different
+from shared.nima.change import change_felt, laws_differ, perceptibly_different
 from shared.nima.features import (
     AXIS_NAMES,
     DEFAULT_FEATURE_SCALE,
@@ -59,6 +59,6 @@ __all__ = [
     "AxisModel", "FeedbackMethod", "ForceRenderer", "Gate", "IdentifyConfig", "Identifier", "ImpedanceModel",
     "MemoryConfig", "ModelKind", "MotionDefinition", "ReleaseConfig", "ReleaseDetector", "RenderConfig", "Selection", "SufficientStats",
     "augmented_state", "block_diagonal_m", "evaluate", "leader_basis", "limit_norm", "limit_rate",
-    "laws_differ", "perceptibly_different", "polynomial_ranges", "residual_sse", "smoothstep", "solve_all_orders",
+    "change_felt", "laws_differ", "perceptibly_different", "polynomial_ranges", "residual_sse", "smoothstep", "solve_all_orders",
     "staleness_fade", "velocity_gate",
 ]

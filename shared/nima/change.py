@@ -35,12 +35,20 @@ def perceptibly_different(new: ImpedanceModel, old: ImpedanceModel | None, jnd_f
     anchor or a new order always counts; so does a long-memory law that appears, goes, changes
     its anchor, its normal axis or its contact state, or whose force differs so over its knots.
     """
+    return change_felt(new, old, jnd_fraction, floor_n) is not None
+
+
+def change_felt(new: ImpedanceModel, old: ImpedanceModel | None, jnd_fraction: float = 0.08,
+                floor_n: float = 0.05) -> str | None:
+    """What of ``perceptibly_different``'s rule the change from ``old`` to ``new`` breaks first:
+    "model" (no old one, a new order or anchor), "window" or "law"; None when nothing is felt.
+    The law is compared only when nothing before it was felt."""
     if old is None or old.orders != new.orders or not np.array_equal(old.reference_pos_m, new.reference_pos_m):
-        return True
+        return "model"
     probes = _support_probes(new)
     if _felt(window_force_batch(new, probes), window_force_batch(old, probes), jnd_fraction, floor_n):
-        return True
-    return laws_differ(new, old, jnd_fraction, floor_n)
+        return "window"
+    return "law" if laws_differ(new, old, jnd_fraction, floor_n) else None
 
 
 def _felt(f_new: np.ndarray, f_old: np.ndarray, jnd_fraction: float, floor_n: float) -> bool:
