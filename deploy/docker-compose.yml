@@ -38,6 +38,9 @@ x-nima: &nima
 services:
   follower:
     <<: *nima
+    # The 1 kHz loop asks for SCHED_FIFO (shared/realtime.py); without this capability it runs
+    # under the ordinary scheduler and says so on stderr and in status (loop_fifo_priority 0).
+    cap_add: [SYS_NICE]
     command:
       - follower
       - --config-file=/etc/nima/nima.toml
@@ -71,6 +74,7 @@ services:
 
   leader:
     <<: *nima
+    cap_add: [SYS_NICE]  # the haptic loop's SCHED_FIFO, as for the follower
     command:
       - leader
       - --config-file=/etc/nima/nima.toml

@@ -15,11 +15,12 @@ from typing import Callable
 
 import numpy as np
 
+from follower.model_stream import ModelStream, StreamCounts, pipeline_clock_ns
+from follower.model_worker import ModelWorker
 from follower.safety import TipLimits, bounded_target
 from shared import protocol
 from shared.motion import MotionConfig, MotionTracker
-from shared.nima import FeedbackMethod, IdentifyConfig, ImpedanceModel, ModelKind, change_felt, laws_differ
-from shared.nima.layers import ContactModelIdentifier
+from shared.nima import FeedbackMethod, IdentifyConfig, ImpedanceModel, ModelKind
 
 
 class MotionSource(str, Enum):
@@ -96,28 +97,28 @@ def follower_config_for(method: str, identify: IdentifyConfig | None = None, **k
 @dataclass
 class FollowerCounters:
     samples: int = 0
-    models: int = 0
-    """Models identified."""
-    published: int = 0
-    """Models sent."""
     forces: int = 0
     clamped: int = 0
     """Targets moved by the workspace box or the speed bound (a jump, or a command outside)."""
     from_lost_leader: int = 0
     """Motion messages that arrived while no leader's token was present, left unused."""
-    unsendable: int = 0
-    """Models the wire's validation refused (never sent; the leader fades them out as stale)."""
 
 
 class FollowerPipeline:
-    def __init__(self, config: FollowerConfig, extractor, stamp_ns: Callable[[float], int] | None = None) -> None:
+    def __init__(self, config: FollowerConfig, extractor, stamp_ns: Callable[[float], int] | None = None,
+                 background: bool = False) -> None:
         """``stamp_ns`` turns the pipeline's time into message stamps (default: the same clock in
-        ns; a service passes the wall clock so that receivers can measure latency)."""
+        ns; a service passes the wall clock so that receivers can measure latency).
+        ``background``: identify in a process of its own (``follower.model_worker``), so that
+        ``step`` returns at once and a model goes out at a later step, when it is ready (the
+        service's real-time loop; ``stamp_ns`` must then be a module-level function, such as
+        ``model_stream.wall_clock_ns``); otherwise within the step that completes its window
+        (``follower.model_stream``), which keeps a lab run deterministic. ``close`` stops the
+        process. Identification and the change rule's counts are in ``stream_counts``."""
         self.config = config
-        self._stamp_ns = stamp_ns or _ns
+        self._stamp_ns = stamp_ns or pipeline_clock_ns
         self.extractor = extractor
         self.home_tip_m = np.array(config.home_tip_m, dtype=float)
-        self.identifier = ContactModelIdentifier(config.identify, config.motion.definition, config.motion.increment_s)
         self._robot_motion = MotionTracker(config.motion)
         self._command_motion = MotionTracker(config.motion)
         self._motion_filter = protocol.SequenceFilter()
@@ -129,7 +130,6 @@ class FollowerPipeline:
         self._pending: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._next_model_s = 0.0
         self._next_force_s = 0.0
-        self._model_seq = 0
         self._force_seq = 0
         self.tip_force_n = np.zeros(3)
         self._robot_tip_m: np.ndarray | None = None
@@ -138,12 +138,30 @@ class FollowerPipeline:
         self._target_t_s = -np.inf
         self.estopped = False
         """Latched by ``estop``: the arm holds until the follower is restarted."""
-        self.last_model: ImpedanceModel | None = None
-        self._sent_model: ImpedanceModel | None = None
-        self._sent_t_s = -np.inf
-        self._full_law: tuple[int, float, ImpedanceModel] | None = None
-        """The last model sent with its law in full: its seq, its time and the model."""
         self.counters = FollowerCounters()
+        models = config.method is not FeedbackMethod.DFR
+        self._stream = ModelStream(config, self._stamp_ns) if models and not background else None
+        self.worker = ModelWorker(config, self._stamp_ns) if models and background else None
+
+    @property
+    def stream_counts(self) -> StreamCounts:
+        """Models identified, sent and refused, and the orders sent, wherever they are identified."""
+        source = self._stream or self.worker
+        return source.counts if source is not None else StreamCounts()
+
+    @property
+    def order_histogram(self) -> list[int]:
+        return self.stream_counts.order_histogram
+
+    @property
+    def last_model(self) -> ImpedanceModel | None:
+        """The newest model identified, when identified here (not in the background)."""
+        return self._stream.last_model if self._stream is not None else None
+
+    def close(self) -> None:
+        """Stop the identification process, if any (models still being identified are not sent)."""
+        if self.worker is not None:
+            self.worker.close()
 
     # -- inputs
 
@@ -243,58 +261,18 @@ class FollowerPipeline:
             return out
         tracker = self._robot_motion if cfg.motion_source is MotionSource.ROBOT else self._command_motion
         self._pending.append((t_s, tracker.unanchored_basis(), self.tip_force_n.copy()))
+        if self.worker is not None:
+            out.extend(self.worker.take())
         if t_s >= self._next_model_s:
             self._next_model_s += 1.0 / cfg.publish_hz * max(1, int((t_s - self._next_model_s) * cfg.publish_hz) + 1)
-            model = self._identify()
-            due = cfg.publish == "fixed" or t_s - self._sent_t_s >= cfg.keepalive_s
-            felt = None if due else change_felt(model, self._sent_model, cfg.jnd_fraction, cfg.jnd_floor_n)
-            if due or felt is not None:
-                try:
-                    out.append(("impedance", self._encode_model(t_s, model, law_felt=True if felt == "law" else None)))
-                except protocol.ProtocolError:  # nothing the wire refuses is sent: the leader fades
-                    self.counters.unsendable += 1
+            if self.worker is None:
+                out.extend(self._stream.models(t_s, [_batch(self._pending)]))
+                self._pending = []
+            elif self.worker.submit(t_s, _batch(self._pending)):  # else: still busy, the samples wait for the next window
+                self._pending = []
         return out
 
-    def _identify(self) -> ImpedanceModel:
-        t, motion, force = zip(*self._pending)
-        self._pending.clear()
-        self.identifier.add_batch(np.array(t), np.array(motion), np.array(force))
-        model, _ = self.identifier.identify()
-        self.last_model = model
-        self.counters.models += 1
-        return model
 
-    def _encode_model(self, t_s: float, model: ImpedanceModel, law_felt: bool | None = None) -> bytes:
-        """``law_felt``: the change rule already found the law felt against the last one sent."""
-        # One clock reading: the window's end is the model's newest sample, never after the stamp.
-        stamp_ns = self._stamp_ns(t_s)
-        window_end_ns = max(stamp_ns - max(int(round((t_s - model.window_end_s) * 1e9)), 0), 0)
-        law_seq, rendered = self._law_reference(t_s, model, law_felt)
-        msg = protocol.impedance_msg(model, seq=self._model_seq, stamp_ns=stamp_ns, window_end_ns=window_end_ns, law_seq=law_seq)
-        data = protocol.encode(msg)
-        if model.memory is not None and law_seq is None:
-            self._full_law = (self._model_seq, t_s, model)
-        self._model_seq += 1
-        self.counters.published += 1
-        self._sent_model, self._sent_t_s = rendered, t_s  # what the leader renders: the change rule's reference
-        return data
-
-    def _law_reference(self, t_s: float, model: ImpedanceModel, law_felt: bool | None) -> tuple[int | None, ImpedanceModel]:
-        """The seq of the last law sent in full if this model may name it instead of carrying its
-        own (the leader would not feel the difference, and it is recent), and the model the leader
-        will then render. When the last model sent renders that law, the change rule's verdict on
-        the law (``law_felt``), when it reached one, is this comparison's."""
-        cfg = self.config
-        if model.memory is None or self._full_law is None or cfg.publish != "change" or cfg.law_refresh_s <= 0:
-            return None, model
-        seq, sent_s, full = self._full_law
-        if law_felt is not None and (self._sent_model is None or self._sent_model.memory is not full.memory):
-            law_felt = None  # the verdict was against another law
-        if t_s - sent_s >= cfg.law_refresh_s or law_felt or (
-                law_felt is None and laws_differ(model, full, cfg.jnd_fraction, cfg.jnd_floor_n)):
-            return None, model
-        return seq, replace(model, memory=full.memory)
-
-
-def _ns(t_s: float) -> int:
-    return max(int(round(t_s * 1e9)), 0)
+def _batch(samples: list[tuple[float, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t, motion, force = zip(*samples)
+    return np.array(t), np.array(motion), np.array(force)

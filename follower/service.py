@@ -17,7 +17,6 @@ fades its force out, and the error propagates to the caller.
 from __future__ import annotations
 
 import math
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -25,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from follower.hardware import HardwareConfig
+from follower.model_stream import wall_clock_ns
 from follower.pipeline import FollowerPipeline, follower_config_for
 from follower.rig import Rig
 from follower.tip_force import NominalCompensation
@@ -33,10 +33,10 @@ from shared import keys
 from shared.files import save_npz
 from shared.nima import IdentifyConfig
 from shared.presence import Presence
-from shared.realtime import Inbox, LoopClock
+from shared.realtime import Inbox, LoopClock, RealtimeConfig, RealtimeLoop, TickBudget, warn_refused
 from shared.recording import open_recorder
-from shared.status import RateMeter, SeqGaps, link_counts, status_message
-from shared.transport import REAL_TIME
+from shared.status import RateMeter, SeqGaps, link_counts, loop_figures, status_message
+from shared.transport import REAL_TIME, RingSubscriber
 
 
 @dataclass(frozen=True)
@@ -49,9 +49,15 @@ class FollowerServiceConfig:
     loop_spin_s: float = 0.0
     """The last part of each loop period spent polling the clock instead of asleep
     (``LoopClock.spin_s``; ``bench/bench_loop.py`` measures it)."""
-    switch_interval_s: float | None = None
-    """``sys.setswitchinterval`` for the service's process: how long a thread may hold the GIL
-    while another waits for it (Python's default 5 ms; None leaves it)."""
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    """How the loop thread is kept on time (``shared.realtime.RealtimeConfig``): SCHED_FIFO
+    priority 40 where the kernel permits it (``--set realtime.priority=0``: the ordinary
+    scheduler), a 0.2 ms GIL switch interval, the collector frozen. Identification runs in a
+    thread of its own beside it (``follower.model_worker``)."""
+    identification: str = "process"
+    """``process``: identification, the change rule and encoding run in a process of their own
+    beside the loop (``follower.model_worker``); ``inline``: within the loop's sample that
+    completes a window, as the lab does (about 2 ms every 10 ms: late ticks)."""
     record: str | None = None
     """Write the measured and true tip forces and the arm's targets to this .npz file at exit
     (the arrays the summaries compare)."""
@@ -75,9 +81,17 @@ class FollowerServiceConfig:
     hardware: HardwareConfig = field(default_factory=HardwareConfig)
 
     def __post_init__(self) -> None:
+        if self.identification not in ("process", "inline"):
+            raise ValueError(f"identification must be process or inline, got {self.identification!r}")
         if self.rig not in RIGS:
             raise ValueError(f"rig must be one of {', '.join(sorted(RIGS))}, got {self.rig!r}")
 
+
+TICK_SECTIONS = ("inputs", "status", "rig", "pipeline", "output")
+"""The loop's tick budget (``shared.realtime.TickBudget``): taking commands, status, the rig's
+step and sensor read, the pipeline's sample (without identification when it runs in the
+background), publishing and recording."""
+INPUTS, STATUS, RIG, PIPELINE, OUTPUT = range(len(TICK_SECTIONS))
 
 INPUTS_EVERY_SAMPLES = 20
 """While a late tick catches up on sensor samples, the commands are taken again every this many
@@ -124,38 +138,46 @@ def make_extractor(config: FollowerServiceConfig):
     raise ValueError(f"extractor must be nominal, gravity or tfe, got {config.extractor!r}")
 
 
-def run_follower(session, config: FollowerServiceConfig, stop: threading.Event | None = None) -> dict:
+def run_follower(session, config: FollowerServiceConfig, stop: threading.Event | None = None, on_status=None) -> dict:
     """Run until ``duration_s`` passes or ``stop`` is set; returns counters. A failing rig raises
-    ``follower.rig.RigError`` after everything has been closed and undeclared."""
+    ``follower.rig.RigError`` after everything has been closed and undeclared. ``on_status
+    (snapshot)``, if given, gets the loop's health at the status cadence
+    (``shared.console.LiveView.update``)."""
     extractor = make_extractor(config)  # a missing model file fails before any device moves
     rig = make_rig(config)
     try:
-        return _serve(session, config, rig, extractor, stop or threading.Event())
+        return _serve(session, config, rig, extractor, stop or threading.Event(), on_status)
     finally:
         rig.close()
 
 
-def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: threading.Event) -> dict:
+def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: threading.Event, on_status) -> dict:
+    # Identification's process starts before the follower announces itself: present means ready.
     pipeline = FollowerPipeline(follower_config_for(config.method, config.identify, home_tip_m=tuple(rig.home_tip_m),
                                                     publish=config.publish),
                                 extractor,
-                                stamp_ns=lambda _t: time.time_ns())
+                                stamp_ns=wall_clock_ns, background=config.identification == "process")
+    try:
+        return _loop(session, config, rig, pipeline, stop, on_status)
+    finally:
+        pipeline.close()
+
+
+def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPipeline, stop: threading.Event, on_status) -> dict:
     # A paced rig's loop runs at its sensor's rate, which its health is judged against.
     paced_hz = rig.rate_hz if rig.paced and math.isfinite(rig.rate_hz) and rig.rate_hz > 0 else None
-    if config.switch_interval_s is not None:
-        sys.setswitchinterval(config.switch_interval_s)
     clock = LoopClock(1.0 / paced_hz if paced_hz else 1e-3, spin_s=0.0 if paced_hz else config.loop_spin_s)
     # Commands are stamped on arrival in the rig's time base, so staleness compares like with like.
     arrival_s = time.monotonic if rig.paced else clock.now_s
     inbox = Inbox()
     motion_seq = SeqGaps()  # every sample as it arrives: loss on the link, not the inbox's
 
-    def on_motion(sample) -> None:
-        payload = sample.payload.to_bytes()
+    def on_motion(payload: bytes) -> None:
         motion_seq.observe(payload)
         inbox.put(arrival_s(), payload)
 
-    subscriber = session.declare_subscriber(keys.motion(config.arm), on_motion)
+    # Drained by the loop (take_inputs): no Python runs in zenoh's threads for the motion stream.
+    subscriber = RingSubscriber(session, keys.motion(config.arm))
     # Any sample on nima/estop stops the arm, whatever its payload (docs/protocol.md): fail safe.
     estop = threading.Event()
     estop_subscriber = session.declare_subscriber(keys.ESTOP, lambda _sample: estop.set())
@@ -168,7 +190,7 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
     status_key = keys.status(config.arm, "follower")
     status_pub = session.declare_publisher(status_key)
     meter = RateMeter()
-    next_status, status_seq, histogram = 0.0, 0, [0] * 5
+    next_status, status_seq = 0.0, 0
     status_sent = [0, 0]  # messages, bytes
     sent = {kind: [0, 0] for kind in publishers}
     token = session.liveliness().declare_token(keys.alive(config.arm, "follower"))
@@ -182,6 +204,7 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
 
     def take_inputs() -> None:
         """The leader's presence, then the commands that arrived since the last call."""
+        subscriber.drain(on_motion)
         if leader.take_lost():
             pipeline.on_leader_lost()
             rec.event(time.monotonic(), "leader_lost")
@@ -193,29 +216,38 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
             pipeline.on_motion(arrival, payload)
             meter.count("motion_in", len(payload))
 
+    realtime = RealtimeLoop(config.realtime)
+    budget = TickBudget(TICK_SECTIONS)
     try:
+        granted = realtime.__enter__()  # after every helper thread started: they keep the ordinary scheduler
+        warn_refused("follower", granted)
         while not stop.is_set():
             t = clock.mark() if rig.paced else clock.wait()
+            budget.start()
             if config.duration_s is not None and t >= config.duration_s:
                 break
             take_inputs()
+            budget.lap(INPUTS)
             if t >= next_status:  # health at 2 Hz, outside the sample loop
                 next_status = t + 0.5
-                meter.set_total("loop", clock.ticks, 0)
-                meter.set_total("loop_late", clock.late_ticks, 0)  # ticks late by over 10 %, per second
+                rates = loop_figures(meter, clock, granted) | meter.rates(t)
                 state = "estop" if pipeline.estopped else "holding" if pipeline.requested_target(rig.t_s) is None else "ok"
-                status = status_message(status_seq, time.time_ns(), "follower", state, meter.rates(t), histogram,
+                status = status_message(status_seq, time.time_ns(), "follower", state, rates, pipeline.order_histogram,
                                         pipeline.motion_filter.dropped_out_of_order, pipeline.motion_filter.invalid)
                 status_pub.put(status)
                 rec.sent(time.monotonic(), status_key, status)
                 status_seq += 1
                 status_sent[0] += 1
                 status_sent[1] += len(status)
+                if on_status is not None:
+                    on_status(_snapshot(config, state, rates, granted, pipeline, clock.period_s, leader.alive.is_set()))
+            budget.lap(STATUS)
             # A paced rig's step waits for the sensor: one sample per pass keeps commands fresh.
             due = samples + 1 if rig.paced else int(t * rig.rate_hz)
             while samples < due:
                 if samples % INPUTS_EVERY_SAMPLES == 0:
                     take_inputs()  # a late tick's catch-up is long: commands keep arriving meanwhile
+                    budget.lap(INPUTS)
                 if estop.is_set() and not pipeline.estopped:
                     pipeline.estop()  # checked every sample: the arm holds from the next command on
                     rec.event(time.monotonic(), "estop")
@@ -225,7 +257,9 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
                 rig.step()
                 samples += 1
                 raw, robot = rig.read_sensor()
+                budget.lap(RIG)
                 out = pipeline.step(rig.t_s, raw, robot)
+                budget.lap(PIPELINE)
                 now = time.monotonic()
                 rec.measured(now, "tip_force_n", pipeline.tip_force_n)
                 if target is not None:
@@ -236,18 +270,18 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
                     sent[kind][0] += 1
                     sent[kind][1] += len(payload)
                     meter.count(kind, len(payload))
-                    if kind == "impedance":
-                        for n in pipeline.last_model.orders:
-                            histogram[n - 1] += 1
                 if config.record:
                     record_t.append(time.monotonic())
                     record_measured.append(pipeline.tip_force_n.copy())
                     record_target.append(target if target is not None else np.full(3, np.nan))
                     if knows_truth:
                         record_true.append(rig.true_tip_force_n)
+                budget.lap(OUTPUT)
     finally:
+        realtime.__exit__(None, None, None)
         # The model stream and the token go first: the leader fades out while the rig closes.
         token.undeclare()
+        subscriber.drain(on_motion, limit=subscriber.capacity)  # what arrived after the last tick: received, pending
         subscriber.undeclare()
         estop_subscriber.undeclare()
         leader_subscriber.undeclare()
@@ -267,8 +301,33 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
             "leader_restarts": pipeline.motion_filter.restarts,
             "motion_seq": motion_seq.summary(),
             "accounting": {motion_key: link_counts(inbox, pipeline.motion_filter, unheeded=pipeline.counters.from_lost_leader)},
-            "home_tip_m": list(rig.home_tip_m), "loop": clock.stats(),
+            "home_tip_m": list(rig.home_tip_m), "loop": clock.stats(), "realtime": realtime.granted,
+            "identification": _identification_counts(pipeline), "tick_budget": budget.summary(clock.period_s),
             "estopped": pipeline.estopped, "clamped": pipeline.counters.clamped}
+
+
+def _snapshot(config: FollowerServiceConfig, state: str, rates: dict, granted: dict, pipeline: FollowerPipeline, period_s: float,
+              leader_present: bool) -> dict:
+    """The loop's health for the live view (``shared.console``)."""
+    worker = pipeline.worker
+    return {"role": "follower", "arm": config.arm, "state": state,
+            "loop": {"rate_hz": rates.get("loop"), "target_hz": 1.0 / period_s, "p99_ms": rates.get("loop_p99_ms"),
+                     "late_per_s": rates.get("loop_late", 0.0), "fifo_priority": granted.get("priority", 0)},
+            "force": {"tip": pipeline.tip_force_n.tolist()},
+            **({"identification": {"models": pipeline.stream_counts.models, "sent/s": round(rates.get("impedance", 0.0), 1),
+                                   "joined": worker.coalesced, "held back": worker.held_back}} if worker is not None else {}),
+            "link": {"commands/s": round(rates.get("motion_in", 0.0), 1), "invalid": pipeline.motion_filter.invalid,
+                     "out of order": pipeline.motion_filter.dropped_out_of_order},
+            "peer": {"name": "leader", "present": leader_present}}
+
+
+def _identification_counts(pipeline: FollowerPipeline) -> dict:
+    counts, worker = pipeline.stream_counts, pipeline.worker
+    out = {"models": counts.models, "published": counts.published, "unsendable": counts.unsendable,
+           "process": worker is not None}
+    if worker is not None:
+        out.update(windows=worker.submitted, coalesced=worker.coalesced, held_back=worker.held_back)
+    return out
 
 
 def _save_recording(path: str, t_s: list, measured: list, true: list | None, target: list) -> None:

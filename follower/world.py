@@ -62,7 +62,10 @@ class Recording:
 
 def smootherstep(x: np.ndarray) -> np.ndarray:
     """C² ramp from 0 (x ≤ 0) to 1 (x ≥ 1): scripted motions start and stop without jerk."""
-    x = np.clip(x, 0.0, 1.0)
+    if isinstance(x, float):  # a scalar (the simulated hand, every tick): the same numbers, without numpy's overhead
+        x = 0.0 if x < 0.0 else 1.0 if x > 1.0 else x
+    else:
+        x = np.clip(x, 0.0, 1.0)
     return x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
 
 

@@ -109,6 +109,10 @@ class LeaderPipeline:
             for n in self.model.orders:
                 self.order_histogram[n - 1] += 1
 
+    def model_age_s(self, t_s: float) -> float | None:
+        """How long ago the model in use arrived (None: none yet)."""
+        return None if self.model is None else t_s - self._model_received_s
+
     def on_force(self, t_s: float, data: bytes) -> None:
         """A force message that arrived at ``t_s``."""
         if self._follower_gone:

@@ -9,7 +9,6 @@ sequence filters reset for the restarted follower. ``finally`` zeroes the device
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from collections import deque
@@ -25,10 +24,17 @@ from shared import keys, protocol
 from shared.files import save_npz
 from shared.nima import FeedbackMethod, RenderConfig
 from shared.presence import Presence
-from shared.realtime import Latest, LoopClock
+from shared.realtime import Latest, LoopClock, RealtimeConfig, RealtimeLoop, TickBudget, warn_refused
 from shared.recording import open_recorder
-from shared.status import RateMeter, SeqGaps, link_counts, status_message
-from shared.transport import REAL_TIME
+from shared.status import RateMeter, SeqGaps, link_counts, loop_figures, status_message
+from shared.transport import REAL_TIME, RingSubscriber
+
+
+TICK_SECTIONS = ("inputs", "device", "render", "output", "status")
+"""The loop's tick budget (``shared.realtime.TickBudget``): taking and decoding what arrived,
+the handle's read and force command, rendering (with the motion message), publishing and
+recording, status."""
+INPUTS, DEVICE, RENDER, OUTPUT, STATUS = range(len(TICK_SECTIONS))
 
 
 @dataclass(frozen=True)
@@ -47,9 +53,10 @@ class LeaderServiceConfig:
     loop_spin_s: float = 0.0
     """The last part of each loop period spent polling the clock instead of asleep
     (``LoopClock.spin_s``; ``bench/bench_loop.py`` measures it)."""
-    switch_interval_s: float | None = None
-    """``sys.setswitchinterval`` for the service's process: how long a thread may hold the GIL
-    while another waits for it (Python's default 5 ms; None leaves it)."""
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    """How the haptic loop's thread is kept on time (``shared.realtime.RealtimeConfig``):
+    SCHED_FIFO priority 40 where the kernel permits it (``--set realtime.priority=0``: the
+    ordinary scheduler), a 0.2 ms GIL switch interval, the collector frozen."""
     render: RenderConfig = field(default_factory=RenderConfig)
     deadband: DeadbandConfig = field(default_factory=DeadbandConfig)
     """Which motion samples are sent (``leader.motion_deadband``): by default a sample when the
@@ -70,16 +77,16 @@ class LeaderServiceConfig:
 
 
 def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: threading.Event | None = None,
-               on_start=None) -> dict:
+               on_start=None, on_status=None) -> dict:
     """Run the haptic loop on ``device`` (connected here, closed at the end) until
     ``duration_s`` passes or ``stop`` is set. ``grip(t_s)``, if given, replaces the device's
-    gripper reading (a simulated operator's grasp). Returns counters and loop statistics."""
+    gripper reading (a simulated operator's grasp). ``on_status(snapshot)``, if given, gets the
+    loop's health at the status cadence (``shared.console.LiveView.update``). Returns counters
+    and loop statistics."""
     stop = stop or threading.Event()
     if config.method not in ("nima", "ima", "dfr"):
         raise ValueError(f"method must be nima, ima or dfr, got {config.method!r}")
     method = FeedbackMethod.DFR if config.method == "dfr" else FeedbackMethod.NIMA
-    if config.switch_interval_s is not None:
-        sys.setswitchinterval(config.switch_interval_s)
     clock = LoopClock(1e-3, spin_s=config.loop_spin_s)
     pipeline = LeaderPipeline(LeaderConfig(method=method, render=config.render, hand_eye=config.hand_eye, deadband=config.deadband,
                                            camera_quat_wxyz=config.camera_quat_wxyz), stamp_ns=lambda _t: time.time_ns())
@@ -87,13 +94,16 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     impedance, force = Latest(keep=protocol.carries_law), Latest()
     impedance_seq = SeqGaps()  # every sample as it arrives: the loop keeps only the newest
 
-    def on_impedance(sample) -> None:
-        payload = sample.payload.to_bytes()
+    def on_impedance(payload: bytes) -> None:
         impedance_seq.observe(payload)
         impedance.put(clock.now_s(), payload)
 
-    subs = [session.declare_subscriber(keys.impedance(config.arm), on_impedance),
-            session.declare_subscriber(keys.force(config.arm), lambda s: force.put(clock.now_s(), s.payload.to_bytes()))]
+    def on_force(payload: bytes) -> None:
+        force.put(clock.now_s(), payload)
+
+    # Drained by the loop at each tick: no Python runs in zenoh's threads for the control streams.
+    rings = [(RingSubscriber(session, keys.impedance(config.arm)), on_impedance), (RingSubscriber(session, keys.force(config.arm)), on_force)]
+    subs = [ring for ring, _ in rings]
     estop = threading.Event()
     subs.append(session.declare_subscriber(keys.ESTOP, lambda _sample: estop.set()))  # any payload: fail safe
     presence = Presence()
@@ -123,9 +133,14 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     if on_start is not None:
         on_start()
     last = start
+    realtime = RealtimeLoop(config.realtime)
+    budget = TickBudget(TICK_SECTIONS)
     try:
+        granted = realtime.__enter__()  # after every helper thread started: they keep the ordinary scheduler
+        warn_refused("leader", granted)
         while not stop.is_set():
             t_loop = clock.wait()
+            budget.start()
             t = t_loop - start  # scenario time
             if config.duration_s is not None and t >= config.duration_s:
                 break
@@ -139,6 +154,8 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
             if presence.take_back():
                 pipeline.on_follower_back()
                 rec.event(now, "follower_back")
+            for ring, on_payload in rings:
+                ring.drain(on_payload)
             items = impedance.take_all()
             for item in items:
                 rec.received(now, impedance_key, item[1])
@@ -149,14 +166,18 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
             if item is not None:
                 rec.received(now, force_key, item[1])
                 pipeline.on_force(item[0] - start, item[1])
+            budget.lap(INPUTS)
             if hasattr(device, "step"):  # a simulated device: its physics advance with the loop
                 device.step(max(t_loop - last, 0.0))
             last = t_loop
             state = device.read()
             if grip is not None:
                 state = replace(state, grip=grip(t))
+            budget.lap(DEVICE)
             rendered, motion = pipeline.step(t, state)
+            budget.lap(RENDER)
             device.command(rendered)
+            budget.lap(DEVICE)
             rec.measured(now, "handle_pos_m", state.pos_m)
             rec.rendered(now, pipeline.force_n)
             if motion is not None:  # None: inside the motion deadband
@@ -164,16 +185,16 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
                 rec.sent(now, motion_key, motion)
                 sent[0] += 1
                 sent[1] += len(motion)
+            budget.lap(OUTPUT)
             if t >= next_status:  # health at 2 Hz
                 next_status = t + 0.5
                 meter.set_total("motion", *sent)
                 meter.set_total("impedance_in", impedance.received, impedance.bytes)
                 meter.set_total("force_in", force.received, force.bytes)
-                meter.set_total("loop", clock.ticks, 0)
-                meter.set_total("loop_late", clock.late_ticks, 0)  # ticks late by over 10 %, per second
+                rates = loop_figures(meter, clock, granted) | meter.rates(t)
                 fresh = pipeline.model is not None or method is FeedbackMethod.DFR
-                status = status_message(status_seq, time.time_ns(), "leader", "estop" if pipeline.estopped else "ok" if fresh and presence.alive.is_set() else "stale",
-                                        meter.rates(t), pipeline.order_histogram,
+                health = "estop" if pipeline.estopped else "ok" if fresh and presence.alive.is_set() else "stale"
+                status = status_message(status_seq, time.time_ns(), "leader", health, rates, pipeline.order_histogram,
                                         dropped=pipeline.impedance_filter.dropped_out_of_order + pipeline.force_filter.dropped_out_of_order,
                                         invalid=pipeline.impedance_filter.invalid + pipeline.force_filter.invalid)
                 status_pub.put(status)
@@ -181,11 +202,18 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
                 status_seq += 1
                 status_sent[0] += 1
                 status_sent[1] += len(status)
+                if on_status is not None:
+                    on_status(_snapshot(config, health, rates, granted, pipeline, t, presence.alive.is_set()))
+            budget.lap(STATUS)
             if config.record:
                 rec_t.append(time.monotonic())
                 rec_force.append(pipeline.force_n)  # follower frame, comparable with the follower's record
                 rec_held.append(state.held)
+            budget.lap(OUTPUT)
     finally:
+        realtime.__exit__(None, None, None)
+        for ring, on_payload in rings:  # what arrived after the last tick is received, and pending
+            ring.drain(on_payload, limit=ring.capacity)
         device.close()
         rec.close()
         token.undeclare()
@@ -200,6 +228,8 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     return {
         "elapsed_s": clock.now_s() - start,
         "loop": clock.stats(),
+        "realtime": realtime.granted,
+        "tick_budget": budget.summary(clock.period_s),
         "sent": {keys.motion(config.arm): sent, status_key: status_sent},
         "received": {keys.impedance(config.arm): [impedance.received, impedance.bytes], keys.force(config.arm): [force.received, force.bytes]},
         "invalid": pipeline.impedance_filter.invalid + pipeline.force_filter.invalid,
@@ -212,3 +242,23 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
         "accounting": {impedance_key: link_counts(impedance, pipeline.impedance_filter, pipeline.from_lost_follower["impedance"]),
                        force_key: link_counts(force, pipeline.force_filter, pipeline.from_lost_follower["force"])},
     }
+
+
+def _snapshot(config: LeaderServiceConfig, state: str, rates: dict, granted: dict, pipeline: LeaderPipeline, t_s: float,
+              follower_present: bool) -> dict:
+    """The loop's health for the live view (``shared.console``)."""
+    age = pipeline.model_age_s(t_s)
+    model = pipeline.model
+    return {"role": "leader", "arm": config.arm, "state": state,
+            "loop": {"rate_hz": rates.get("loop"), "target_hz": 1000.0, "p99_ms": rates.get("loop_p99_ms"),
+                     "late_per_s": rates.get("loop_late", 0.0), "fifo_priority": granted.get("priority", 0)},
+            **({} if config.method == "dfr" else {"model": {"age_ms": None if age is None else 1e3 * age,
+                                                          "orders": None if model is None else model.orders,
+                                                          "law": model is not None and model.memory is not None}}),
+            "force": {"rendered": pipeline.force_n.tolist()},
+            "link": {"in/s": round(rates.get("impedance_in", 0.0) + rates.get("force_in", 0.0), 1),
+                     "out/s": round(rates.get("motion", 0.0), 1),
+                     "invalid": pipeline.impedance_filter.invalid + pipeline.force_filter.invalid,
+                     "out of order": pipeline.impedance_filter.dropped_out_of_order + pipeline.force_filter.dropped_out_of_order,
+                     "law missing": pipeline.laws.missing},
+            "peer": {"name": "follower", "present": follower_present}}

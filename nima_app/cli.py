@@ -185,9 +185,9 @@ def cmd_follower(args: argparse.Namespace) -> int:
     from follower.rig import RigError
 
     stop = _stop_on_signals()
-    with session:
+    with session, _live_view(args) as view:
         try:
-            stats = run_follower(session, config, stop)
+            stats = run_follower(session, config, stop, on_status=view.update if view.enabled else None)
         except (ValueError, ImportError) as exc:  # a missing model file, a device SDK not installed
             print(f"nima follower: error: {exc}", file=sys.stderr)
             return EXIT_BAD_INPUT
@@ -240,16 +240,24 @@ def cmd_leader(args: argparse.Namespace) -> int:
         print(f"nima leader: error: device must be sim or omega, got {config.device!r}", file=sys.stderr)
         return EXIT_BAD_INPUT
     stop = _stop_on_signals()
-    with session:
+    with session, _live_view(args) as view:
         try:
             stats = run_leader(session, config, device, grip=grip, stop=stop,
-                               on_start=lambda: print(f"nima leader: follower found, haptic loop running on {config.arm}", flush=True))
+                               on_start=lambda: print(f"nima leader: follower found, haptic loop running on {config.arm}", flush=True),
+                               on_status=view.update if view.enabled else None)
         except TimeoutError as exc:
             print(f"nima leader: error: {exc}", file=sys.stderr)
             return 1
     _warn_if_degraded("leader", stats)
     _write_stats(args, stats)
     return 0
+
+
+def _live_view(args: argparse.Namespace):
+    """The service's live view (``shared.console``), started before the loop raises its priority."""
+    from shared.console import LiveView
+
+    return LiveView(enabled=None if args.live == "auto" else args.live == "on")
 
 
 def _warn_if_degraded(role: str, stats: dict) -> None:
@@ -517,6 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="record every message sent and received and what was measured and rendered, as it happens, "
                             "to FILE (readable after a crash; see nima replay)")
         p.add_argument("--stats", help="write counters and loop statistics to this JSON file at exit")
+        p.add_argument("--live", choices=("auto", "on", "off"), default="auto",
+                       help="a live view of the loop's rate, the model, the force, the link and the peer, refreshed twice "
+                            "a second (auto: on when stdout is a terminal, off when it is piped or redirected)")
         if role == "follower":
             p.add_argument("--seed", type=int)
             p.add_argument("--publish", choices=("fixed", "change"),

@@ -44,8 +44,9 @@ def frame_with_z_axis(z_axis: np.ndarray) -> np.ndarray:
     ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     x = ref - np.dot(ref, z) * z
     x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return np.column_stack([x, y, z])
+    (z0, z1, z2), (x0, x1, x2) = z.tolist(), x.tolist()
+    y = (z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0)  # z × x, as np.cross computes it
+    return np.array([x, y, z]).T
 
 
 # --------------------------------------------------------------------------- IMU angles, quaternion

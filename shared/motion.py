@@ -150,7 +150,9 @@ class MotionTracker:
 
     def update(self, t_s: float, pos_m: np.ndarray) -> np.ndarray:
         v, a = self._diff.update(t_s, pos_m)
-        self._kin = np.stack([np.asarray(pos_m, dtype=float), v, a])
+        kin = np.empty((3, 3))
+        kin[0], kin[1], kin[2] = pos_m, v, a
+        self._kin = kin
         self._t = t_s
         self._history.push(t_s, self._kin)
         return self._kin.copy()

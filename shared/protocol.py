@@ -189,7 +189,33 @@ def _array(name: str, value: Any, length: int) -> Sequence[Any]:
 def _vector(name: str, value: Any, length: int, bound: float, precision: str = "f32") -> tuple[float, ...]:
     """A tuple of ``length`` Python floats, each finite, within ``[-bound, bound]`` and rounded."""
     items = _array(name, value, length)
+    if precision == "f32":
+        rounded = _f32_vector(items, bound)
+        if rounded is not None:
+            return rounded
     return tuple(_real(f"{name}[{i}]", x, -bound, bound, precision=precision) for i, x in enumerate(items))
+
+
+_PLAIN_REALS = frozenset((float, int, np.float64, np.float32))
+
+
+def _f32_vector(items: Sequence[Any], bound: float) -> tuple[float, ...] | None:
+    """``_real`` on every item, inlined for the common case (plain reals that round into range):
+    the same rounding and the same bound, without a call and an error label per element. None
+    at the first item that is not such a value: the per-element path then names it."""
+    hi = _bound(bound, "f32")
+    out = []
+    for x in items:
+        if type(x) not in _PLAIN_REALS:  # bool is not int here: refused as _real does
+            return None
+        try:
+            r = _F32.unpack(_F32.pack(x))[0]
+        except OverflowError:
+            return None
+        if not -hi <= r <= hi:  # NaN and inf fail too
+            return None
+        out.append(r)
+    return tuple(out)
 
 
 def _knot_vector(name: str, value: Any, lo: float, hi: float, precision: str = "f32") -> tuple[float, ...]:

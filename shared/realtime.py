@@ -11,10 +11,15 @@ callback put is accounted for: ``received == dropped + taken + pending``.
 
 from __future__ import annotations
 
+import gc
+import os
+import struct
+import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -32,6 +37,9 @@ class LoopClock:
         self._last: float | None = None
         self._first = self._start
         self._periods_s = np.empty(history)
+        self._wake_late_s = np.empty(history)
+        """How long after its deadline each tick woke (``wait`` only)."""
+        self._wakes = 0
         self._count = 0
         self.overruns = 0
         self.ticks = 0
@@ -56,10 +64,14 @@ class LoopClock:
                 time.sleep(delay - self.spin_s)
             while self.spin_s and time.monotonic() < self._next:
                 pass
-        elif -delay > self.period_s:
+        deadline = self._next
+        if -delay > self.period_s:
             self.overruns += 1
             self._next = time.monotonic()  # do not try to catch up with a burst of ticks
-        return self.mark()
+        t = self.mark()
+        self._wake_late_s[self._wakes % len(self._wake_late_s)] = max(self._last - deadline, 0.0)
+        self._wakes += 1
+        return t
 
     def mark(self) -> float:
         """Count a tick paced by something else (a device that blocks until its next sample) and
@@ -85,6 +97,14 @@ class LoopClock:
         i = self._count % n
         return np.concatenate([self._periods_s[i:], self._periods_s[:i]])
 
+    def recent_periods_ms(self, n: int) -> np.ndarray:
+        """The newest ``n`` periods [ms] (fewer at the start), without copying the whole history:
+        cheap enough to summarise inside the loop."""
+        size, count = len(self._periods_s), self._count
+        n = min(n, count, size)
+        idx = (np.arange(count - n, count)) % size
+        return self._periods_s[idx] * 1e3
+
     def stats(self) -> dict:
         """The loop's health: achieved rate against the target, period percentiles and maximum
         [ms] over the history, late ticks and overruns since start, and whether it was
@@ -97,8 +117,58 @@ class LoopClock:
         if periods.size:
             out.update(period_p50_ms=float(np.percentile(periods, 50)), period_p99_ms=float(np.percentile(periods, 99)),
                        period_max_ms=float(periods.max()))
+        if self._wakes:
+            late = self._wake_late_s[:min(self._wakes, len(self._wake_late_s))] * 1e3
+            out.update(wake_late_p50_ms=float(np.percentile(late, 50)), wake_late_p99_ms=float(np.percentile(late, 99)),
+                       wake_late_max_ms=float(late.max()))
         reasons = loop_health(out)
         out["degraded"], out["degraded_reasons"] = bool(reasons), reasons
+        return out
+
+
+class TickBudget:
+    """Where a loop's ticks spend their time: the wall time of each named section, from one
+    ``lap`` to the next, summed and its maximum kept, and each tick's total work (``start`` to its
+    last ``lap``; the rest of the period is the wait). A few hundred ns per lap, so a loop can
+    keep it on always; ``summary`` is the profile of one tick's budget."""
+
+    def __init__(self, sections: tuple[str, ...], history: int = 120_000) -> None:
+        self.sections = sections
+        self._sum_s = [0.0] * len(sections)
+        self._max_s = [0.0] * len(sections)
+        self._work_s = np.empty(history)
+        self._t: float | None = None
+        self._tick_start = 0.0
+        self.ticks = 0
+
+    def start(self) -> None:
+        """A tick begins (after its wait): the previous tick's work is closed."""
+        now = time.perf_counter()
+        if self._t is not None:
+            self._work_s[(self.ticks - 1) % len(self._work_s)] = self._t - self._tick_start
+        self._t = self._tick_start = now
+        self.ticks += 1
+
+    def lap(self, section: int) -> None:
+        """Section number ``section`` (an index into ``sections``) ends now."""
+        now = time.perf_counter()
+        d = now - self._t
+        self._sum_s[section] += d
+        if d > self._max_s[section]:
+            self._max_s[section] = d
+        self._t = now
+
+    def summary(self, period_s: float) -> dict:
+        """Per section: mean [µs per tick], share of the period [%], maximum [ms]; and the work
+        per tick, mean/p99/max."""
+        n = max(self.ticks, 1)
+        done = min(self.ticks - 1, len(self._work_s))
+        work = self._work_s[:max(done, 0)] * 1e3
+        out = {"sections": {name: {"mean_us": 1e6 * total / n, "period_pct": 100 * total / n / period_s, "max_ms": 1e3 * peak}
+                            for name, total, peak in zip(self.sections, self._sum_s, self._max_s)},
+               "ticks": self.ticks}
+        if work.size:
+            out.update(work_mean_ms=float(work.mean()), work_p99_ms=float(np.percentile(work, 99)), work_max_ms=float(work.max()))
         return out
 
 
@@ -121,6 +191,142 @@ def loop_health(stats: dict) -> list[str]:
     if p99 is not None and p99 > MAX_P99_PERIODS * 1e3 / target:
         reasons.append(f"period p99 {p99:.2f} ms, over {MAX_P99_PERIODS:g} periods of {1e3 / target:.2f} ms")
     return reasons
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    """How a service's loop thread asks the kernel and the interpreter to keep it on time.
+
+    ``priority``: SCHED_FIFO priority (1–99) for the loop thread, so that it runs the moment its
+    sleep ends instead of waiting behind other threads and processes for a core; 0 leaves it
+    under the ordinary scheduler. Below the kernel's own interrupt threads (50) by default.
+    ``cpus``: pin the loop thread to these cores (None: wherever the kernel puts it).
+    ``switch_interval_s``: ``sys.setswitchinterval`` for the process, how long another thread may
+    hold the GIL while the loop waits for it (Python's default is 5 ms, five ticks).
+    ``freeze_gc``: move everything allocated before the loop to the collector's permanent
+    generation, so that a collection during the loop walks only what the loop itself made.
+    ``cpu_latency_us``: while the loop runs, ask the kernel's power management (PM QoS,
+    ``/dev/cpu_dma_latency``, as cyclictest does) to keep the cores out of idle states slower to
+    leave than this; 0 keeps them in the shallowest. A core woken from a deep idle state starts
+    the loop's tick tens to hundreds of µs late (on this machine the wake p99 goes from 0.15 to
+    0.04 ms). It costs power, not CPU time. None leaves the idle states alone.
+    """
+
+    priority: int = 40
+    cpus: tuple[int, ...] | None = None
+    switch_interval_s: float | None = 0.0002
+    freeze_gc: bool = True
+    cpu_latency_us: int | None = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.priority <= 99:
+            raise ValueError(f"priority must be 0 (off) or 1-99, got {self.priority}")
+        if self.switch_interval_s is not None and not self.switch_interval_s > 0:
+            raise ValueError(f"switch_interval_s must be > 0 or None, got {self.switch_interval_s}")
+        if self.cpus is not None and (not self.cpus or min(self.cpus) < 0):
+            raise ValueError(f"cpus must name at least one core (0, 1, ...), got {self.cpus}")
+        if self.cpu_latency_us is not None and not 0 <= self.cpu_latency_us <= 2_000_000:
+            raise ValueError(f"cpu_latency_us must be 0 ... 2000000 or None, got {self.cpu_latency_us}")
+
+
+PM_QOS_CPU_LATENCY = "/dev/cpu_dma_latency"
+
+
+class RealtimeLoop:
+    """``with RealtimeLoop(config) as granted:`` applies ``config`` to the calling thread (the
+    loop's) and its process, and restores the thread's scheduling, the switch interval and the
+    collector on exit. What the kernel refuses is reported, never raised: the loop then runs as
+    an ordinary thread and says so.
+
+    Threads inherit their creator's policy, so enter after every helper thread (network,
+    recorder, identification) has been started. ``granted``: ``{"scheduler": "fifo" | "other",
+    "priority", "cpus", "switch_interval_s", "gc_frozen", "cpu_latency_us", "refused":
+    [reasons]}``."""
+
+    def __init__(self, config: RealtimeConfig) -> None:
+        self.config = config
+        self.granted: dict = {}
+        self._saved: tuple | None = None
+        self._latency_fd: int | None = None
+
+    def _close_latency(self) -> None:
+        if self._latency_fd is not None:
+            os.close(self._latency_fd)  # the kernel drops the request with the file
+            self._latency_fd = None
+
+    def __enter__(self) -> dict:
+        config, refused = self.config, []
+        saved_policy = saved_cpus = None
+        try:
+            saved_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
+            saved_cpus = os.sched_getaffinity(0)
+        except (AttributeError, OSError):
+            pass
+        scheduler, priority = "other", 0
+        if config.priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(config.priority))  # 0: the calling thread
+                scheduler, priority = "fifo", config.priority
+            except (AttributeError, OSError) as e:  # not Linux, or no CAP_SYS_NICE / RLIMIT_RTPRIO
+                refused.append(f"SCHED_FIFO priority {config.priority}: {getattr(e, 'strerror', None) or e}")
+        cpus = sorted(saved_cpus) if saved_cpus else None
+        if config.cpus is not None:
+            try:
+                os.sched_setaffinity(0, config.cpus)
+                cpus = sorted(os.sched_getaffinity(0))
+            except (AttributeError, OSError) as e:
+                refused.append(f"CPU affinity {list(config.cpus)}: {getattr(e, 'strerror', None) or e}")
+        latency_us = None
+        if config.cpu_latency_us is not None:
+            try:
+                self._latency_fd = os.open(PM_QOS_CPU_LATENCY, os.O_WRONLY)
+                os.write(self._latency_fd, struct.pack("i", config.cpu_latency_us))  # held while the file is open
+                latency_us = config.cpu_latency_us
+            except OSError as e:
+                self._close_latency()
+                refused.append(f"CPU idle latency {config.cpu_latency_us} us ({PM_QOS_CPU_LATENCY}): {e.strerror or e}")
+        self._saved = (saved_policy, saved_cpus, sys.getswitchinterval(), gc.isenabled())
+        if config.switch_interval_s is not None:
+            sys.setswitchinterval(config.switch_interval_s)
+        if config.freeze_gc:
+            gc.collect()
+            gc.freeze()
+        self.granted = {"scheduler": scheduler, "priority": priority, "cpus": cpus, "switch_interval_s": sys.getswitchinterval(),
+                        "gc_frozen": config.freeze_gc, "cpu_latency_us": latency_us, "refused": refused}
+        return self.granted
+
+    def __exit__(self, *exc) -> None:
+        if self._saved is None:
+            return
+        policy, cpus, switch, _ = self._saved
+        self._saved = None
+        self._close_latency()
+        if self.config.freeze_gc:
+            gc.unfreeze()
+        sys.setswitchinterval(switch)
+        try:
+            if cpus is not None:
+                os.sched_setaffinity(0, cpus)
+            if policy is not None:
+                os.sched_setscheduler(0, policy[0], policy[1])
+        except (AttributeError, OSError):
+            pass  # back to what it was: permitted wherever the change was
+
+
+def make_thread_ordinary() -> None:
+    """Put the calling thread under the ordinary scheduler (a helper thread started by a loop
+    thread that runs under SCHED_FIFO would otherwise inherit its priority)."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass  # lowering is always permitted where the call exists; elsewhere there was nothing to lower
+
+
+def warn_refused(role: str, granted: dict) -> None:
+    """One line on stderr for each real-time request the kernel refused."""
+    for reason in granted.get("refused", ()):
+        print(f"nima {role}: the loop runs without {reason}", file=sys.stderr)
 
 
 class _Mailbox:

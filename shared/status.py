@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 
+import numpy as np
+
 from shared import protocol
 
 
@@ -19,7 +21,8 @@ class RateMeter:
         c[0] += 1
         c[1] += nbytes
 
-    def set_total(self, name: str, messages: int, nbytes: int) -> None:
+    def set_total(self, name: str, messages: int, nbytes: int | None = None) -> None:
+        """``nbytes`` None: a count without bytes (ticks), reported as ``<name>`` alone."""
         self.counts[name] = [messages, nbytes]
 
     def rates(self, t_s: float) -> dict[str, float]:
@@ -30,15 +33,36 @@ class RateMeter:
             n0, b0 = self._last.get(name, [0, 0])
             if dt and dt > 0:
                 out[name[:50]] = (n - n0) / dt
-                out[f"{name[:50]}_bytes"] = (b - b0) / dt
+                if b is not None:
+                    out[f"{name[:50]}_bytes"] = (b - (b0 or 0)) / dt
         self._last = {k: list(v) for k, v in self.counts.items()}
         self._last_t = t_s
         return dict(list(out.items())[: protocol.MAX_RATES])
 
 
+STATUS_PERIODS = 500
+"""The loop figures in status describe this many of the newest periods (0.5 s at 1 kHz)."""
+
+
+def loop_figures(meter: RateMeter, clock, realtime: dict) -> dict[str, float]:
+    """The loop's health for a status message: its tick rate and the rate of ticks late by over
+    10 % of a period (through ``meter``), and, returned, the period p50/p99/max [ms] over the
+    newest ``STATUS_PERIODS`` periods and the SCHED_FIFO priority it runs at (0: the ordinary
+    scheduler, ``shared.realtime.RealtimeLoop``)."""
+    meter.set_total("loop", clock.ticks)
+    meter.set_total("loop_late", clock.late_ticks)
+    periods = clock.recent_periods_ms(STATUS_PERIODS)
+    figures = {"loop_fifo_priority": float(realtime.get("priority", 0))}
+    if periods.size:
+        p50, p99 = np.percentile(periods, (50, 99))
+        figures.update(loop_p50_ms=float(p50), loop_p99_ms=float(p99), loop_max_ms=float(periods.max()))
+    return figures
+
+
 def status_message(seq: int, stamp_ns: int, role: str, state: str, rates_hz: dict[str, float],
                    order_histogram=(0, 0, 0, 0, 0), dropped: int = 0, invalid: int = 0) -> bytes:
-    clean = {k: min(max(float(v), 0.0), protocol.MAX_RATE_HZ) for k, v in rates_hz.items()}
+    """``rates_hz``: the first ``protocol.MAX_RATES`` entries are sent."""
+    clean = {k: min(max(float(v), 0.0), protocol.MAX_RATE_HZ) for k, v in list(rates_hz.items())[:protocol.MAX_RATES]}
     return protocol.encode(protocol.StatusMsg(seq=seq, stamp_ns=stamp_ns, role=role, state=state, rates_hz=clean,
                                               order_histogram=tuple(int(x) for x in order_histogram), dropped=dropped, invalid=invalid))
 

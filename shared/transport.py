@@ -39,6 +39,40 @@ the same queue holds seconds of motion. ``bench/bench_stalled_peer.py`` measures
 latency when the link keeps up, no loss on either link behind a peer stopped for 200 ms."""
 
 
+RING_CAPACITY = 256
+"""Samples a ``RingSubscriber`` holds: 256 ms of a 1 kHz stream."""
+DRAIN_LIMIT = 64
+"""Samples one ``drain`` takes at most, so that a flood costs a tick a bounded time."""
+
+
+class RingSubscriber:
+    """A subscriber whose samples zenoh keeps in a bounded ring (``zenoh.handlers.RingChannel``)
+    in its own threads without running any Python: a loop drains it at the start of each tick, so
+    delivering a sample never takes the GIL from the loop (a callback would, at any moment).
+
+    The ring overflows only when the loop has not drained ``capacity`` samples (a stall of a
+    quarter of a second at 1 kHz, or a flood); the oldest then go, and the receiver's
+    ``shared.status.SeqGaps`` counts them with what the link lost."""
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int = RING_CAPACITY) -> None:
+        self._subscriber = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self.capacity = capacity
+
+    def drain(self, on_payload, limit: int = DRAIN_LIMIT) -> int:
+        """Hand at most ``limit`` waiting payloads, oldest first, to ``on_payload(bytes)``."""
+        n = 0
+        while n < limit:
+            sample = self._subscriber.try_recv()
+            if sample is None:
+                break
+            on_payload(sample.payload.to_bytes())
+            n += 1
+        return n
+
+    def undeclare(self) -> None:
+        self._subscriber.undeclare()
+
+
 @dataclass(frozen=True)
 class ZenohOptions:
     mode: str = "peer"

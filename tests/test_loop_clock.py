@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import gc
+import os
+import sys
+import threading
+
+import numpy as np
 import pytest
 
 from shared import realtime
-from shared.realtime import LoopClock, loop_health
+from shared.realtime import LoopClock, RealtimeConfig, RealtimeLoop, TickBudget, loop_health, make_thread_ordinary
 
 
 class FakeTime:
@@ -61,3 +67,89 @@ def test_a_jittery_loop_is_degraded_by_its_p99(fake_time: FakeTime) -> None:
 def test_too_short_a_loop_is_not_judged() -> None:
     assert loop_health({"target_hz": 1000.0, "rate_hz": None, "period_p99_ms": None}) == []
     assert LoopClock(1e-3).stats()["degraded"] is False
+
+
+# --------------------------------------------------------------------------- real-time requests
+
+
+def _policy() -> tuple[int, int]:
+    return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+
+def test_the_loop_thread_gets_what_it_asks_for_and_gives_it_back() -> None:
+    before, switch = _policy(), sys.getswitchinterval()
+    config = RealtimeConfig(priority=10, switch_interval_s=0.0003, freeze_gc=True, cpu_latency_us=None)
+    with RealtimeLoop(config) as granted:
+        if granted["scheduler"] == "fifo":  # root, CAP_SYS_NICE or an RLIMIT_RTPRIO of 10
+            assert _policy() == (os.SCHED_FIFO, 10) and granted["refused"] == []
+        else:
+            assert granted["refused"] and "SCHED_FIFO priority 10" in granted["refused"][0]
+        assert sys.getswitchinterval() == pytest.approx(0.0003) and granted["switch_interval_s"] == pytest.approx(0.0003)
+        assert gc.get_freeze_count() > 0
+        helper = {}
+        thread = threading.Thread(target=lambda: (make_thread_ordinary(), helper.update(policy=_policy())))
+        thread.start()
+        thread.join()
+        assert helper["policy"][0] == os.SCHED_OTHER  # a helper started by the loop does not compete with it
+    assert _policy() == before and sys.getswitchinterval() == switch and gc.get_freeze_count() == 0
+
+
+def test_a_refused_priority_is_reported_not_raised(monkeypatch) -> None:
+    def refuse(*_args):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(realtime.os, "sched_setscheduler", refuse)
+    with RealtimeLoop(RealtimeConfig(priority=40, cpus=(0,), cpu_latency_us=None)) as granted:
+        assert granted["scheduler"] == "other" and granted["priority"] == 0
+        assert granted["refused"] == ["SCHED_FIFO priority 40: Operation not permitted"]
+        assert granted["cpus"] == [0]
+
+
+def test_the_idle_latency_request_is_held_while_the_loop_runs(tmp_path, monkeypatch) -> None:
+    request = tmp_path / "cpu_dma_latency"
+    request.write_bytes(b"")
+    monkeypatch.setattr(realtime, "PM_QOS_CPU_LATENCY", str(request))
+    loop = RealtimeLoop(RealtimeConfig(priority=0, cpu_latency_us=5))
+    with loop as granted:
+        assert granted["cpu_latency_us"] == 5 and request.read_bytes() == (5).to_bytes(4, sys.byteorder)
+        assert loop._latency_fd is not None
+    assert loop._latency_fd is None  # closed: the kernel drops the request
+    monkeypatch.setattr(realtime, "PM_QOS_CPU_LATENCY", str(tmp_path / "absent" / "cpu_dma_latency"))
+    with RealtimeLoop(RealtimeConfig(priority=0, cpu_latency_us=0)) as granted:
+        assert granted["cpu_latency_us"] is None and "CPU idle latency 0 us" in granted["refused"][0]
+
+
+@pytest.mark.parametrize("bad", [{"priority": 100}, {"priority": -1}, {"switch_interval_s": 0.0}, {"cpus": ()},
+                                 {"cpu_latency_us": -1}])
+def test_bad_realtime_settings_are_refused(bad: dict) -> None:
+    with pytest.raises(ValueError):
+        RealtimeConfig(**bad)
+
+
+def test_the_tick_budget_accounts_for_each_section(monkeypatch) -> None:
+    now = [0.0]
+    monkeypatch.setattr(realtime.time, "perf_counter", lambda: now[0])
+    budget = TickBudget(("read", "render"))
+    for k in range(100):
+        budget.start()
+        now[0] += 100e-6
+        budget.lap(0)
+        now[0] += 300e-6 if k < 99 else 2e-3
+        budget.lap(1)
+        now[0] += 0.5e-3  # the wait
+    budget.start()
+    summary = budget.summary(1e-3)
+    assert summary["sections"]["read"]["mean_us"] == pytest.approx(100.0 * 101 / 101, rel=0.02)
+    assert summary["sections"]["render"]["max_ms"] == pytest.approx(2.0)
+    assert summary["work_mean_ms"] == pytest.approx((99 * 0.4 + 2.1) / 100)
+    assert summary["work_max_ms"] == pytest.approx(2.1) and summary["ticks"] == 101
+
+
+def test_recent_periods_and_wake_lateness(fake_time: FakeTime, monkeypatch) -> None:
+    clock = LoopClock(1e-3, history=8)
+    monkeypatch.setattr(realtime.time, "sleep", lambda s: setattr(fake_time, "now", fake_time.now + s + 0.0002))
+    for _ in range(20):
+        clock.wait()
+    assert np.allclose(clock.recent_periods_ms(5), 1.0) and len(clock.recent_periods_ms(50)) == 8
+    stats = clock.stats()
+    assert stats["wake_late_p99_ms"] == pytest.approx(0.2) and stats["late_ticks"] == 0

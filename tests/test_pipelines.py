@@ -61,7 +61,7 @@ def test_follower_silent_while_taring_then_publishes_impedance_at_publish_hz() -
     # Published roughly every 10 ms.
     gaps = np.diff([t for t, _, _ in msgs])
     assert np.all(gaps > 0.008) and np.all(gaps < 0.012)
-    assert pipe.counters.models == seqs[-1] + 1
+    assert pipe.stream_counts.models == seqs[-1] + 1
 
 
 def test_follower_dfr_publishes_forces_at_1khz_and_no_impedance() -> None:
@@ -77,7 +77,7 @@ def test_follower_dfr_publishes_forces_at_1khz_and_no_impedance() -> None:
     # At rest out of contact the tip-force estimate is only noise and the offset error.
     forces = np.array([m.force_n for m in decoded])
     assert np.all(np.linalg.norm(forces, axis=1) < 1.0)
-    assert pipe.counters.models == 0
+    assert pipe.stream_counts.models == 0
 
 
 def _tared_follower():
@@ -360,7 +360,7 @@ def test_change_triggered_publication_sends_fewer_models_with_a_keepalive() -> N
             pipe.on_motion(t, _motion(k, t, pos))
     out_fixed = _run_follower(fixed_world, fixed, 1.0)
     out_change = _run_follower(change_world, change, 1.0)
-    assert fixed.counters.models == change.counters.models
+    assert fixed.stream_counts.models == change.stream_counts.models
     sent_change = [t for t, kind, _ in out_change if kind == "impedance"]
     assert len(sent_change) < len([1 for _, kind, _ in out_fixed if kind == "impedance"])
     assert np.max(np.diff(sent_change)) <= change.config.keepalive_s + 0.0105  # never quiet for longer

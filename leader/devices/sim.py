@@ -108,13 +108,19 @@ class SimOperatorHand:
     def __init__(self, config: HandConfig, path: Path) -> None:
         self.config = config
         self.path = path
+        self._last: tuple[float, IntendedMotion] | None = None
+        """The newest time asked about and the path there: a sub-step asks twice."""
 
     def intended(self, t_s: float) -> IntendedMotion:
+        if self._last is not None and self._last[0] == t_s:
+            return self._last[1]
         pos, vel, acc, holding = self.path(t_s)
-        return np.asarray(pos, dtype=float), np.asarray(vel, dtype=float), np.asarray(acc, dtype=float), bool(holding)
+        motion = np.asarray(pos, dtype=float), np.asarray(vel, dtype=float), np.asarray(acc, dtype=float), bool(holding)
+        self._last = (t_s, motion)
+        return motion
 
     def holding(self, t_s: float) -> bool:
-        return bool(self.path(t_s)[3])
+        return self.intended(t_s)[3]
 
     def mass_kg(self, t_s: float) -> float:
         """Mass the hand adds to the handle at t: its own while holding, none once let go.
