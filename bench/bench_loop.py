@@ -7,11 +7,15 @@ about 15 µs) while the process also does what the services do beside the loop: 
 decodes messages and runs Python for a few ms at a time while holding the GIL (zenoh callbacks,
 msgpack, the recorder). Each wait strategy runs under each load, interleaved in one run:
 
-* ``sleep``: sleep to each deadline (the services' loop today);
+* ``sleep``: sleep to each deadline, nothing else;
 * ``spin``: sleep to 0.3 ms before the deadline, then poll the clock;
 * ``spin+switch``: the same, with ``sys.setswitchinterval(0.0002)``, so that a thread holding
   the GIL hands it over after 0.2 ms instead of 5 ms;
-* ``spin+switch+gc``: the same, with the garbage collector frozen and off during the loop.
+* ``spin+switch+gc``: the same, with the garbage collector frozen and off during the loop;
+* ``fifo``: the services' ``RealtimeLoop`` without its idle-state request: SCHED_FIFO priority
+  40 (where the kernel permits it), the 0.2 ms switch interval, the collector frozen; sleeping;
+* ``fifo+idle``: the services' default, the same with the cores held out of deep idle states
+  (PM QoS, ``/dev/cpu_dma_latency``).
 
 Loads: ``quiet`` (the loop alone), ``gil`` (the Python thread beside it), ``gil+busy`` (and a
 busy process spinning on the other core). Printed: period p50/p99/max, the share of ticks late
@@ -32,7 +36,7 @@ import time
 import numpy as np
 
 from shared import protocol
-from shared.realtime import LoopClock
+from shared.realtime import LoopClock, RealtimeConfig, RealtimeLoop
 
 
 def _busy(stop) -> None:
@@ -77,11 +81,18 @@ def run(strategy: str, load: str, seconds: float) -> np.ndarray:
         gc.disable()
     work = np.random.default_rng(0).normal(size=(3, 15))
     clock = LoopClock(1e-3, spin_s=0.0003 if strategy.startswith("spin") else 0.0)
+    realtime = RealtimeLoop(RealtimeConfig(cpu_latency_us=0 if strategy == "fifo+idle" else None)) if strategy.startswith("fifo") else None
     try:
+        if realtime is not None:
+            granted = realtime.__enter__()
+            if granted["refused"]:
+                print(f"  ({strategy}: refused {'; '.join(granted['refused'])})")
         end = seconds
         while clock.wait() < end:
             np.tanh(work @ work.T).sum()  # about a render's worth of numpy
     finally:
+        if realtime is not None:
+            realtime.__exit__(None, None, None)
         stop.set()
         for p, pstop in procs:
             pstop.set()
@@ -99,7 +110,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=4.0, help="seconds per strategy and load (default 4)")
     args = parser.parse_args()
-    strategies = ("sleep", "spin", "spin+switch", "spin+switch+gc")
+    strategies = ("sleep", "spin", "spin+switch", "spin+switch+gc", "fifo", "fifo+idle")
     loads = ("quiet", "gil", "gil+busy")
     print(f"1 kHz loop, {args.seconds:g} s per case, this machine ({multiprocessing.cpu_count()} cores)")
     print(f"{'load':10s} {'strategy':16s} {'p50 ms':>7s} {'p99 ms':>7s} {'max ms':>7s} {'late %':>7s} {'p99 / sleep':>12s}")

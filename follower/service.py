@@ -36,6 +36,7 @@ from shared.presence import Presence
 from shared.realtime import Inbox, LoopClock, RealtimeConfig, RealtimeLoop, TickBudget, warn_refused
 from shared.recording import open_recorder
 from shared.status import RateMeter, SeqGaps, link_counts, loop_figures, status_message
+from shared.status import warm_up as warm_up_status
 from shared.transport import REAL_TIME, RingSubscriber
 
 
@@ -219,6 +220,7 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
     realtime = RealtimeLoop(config.realtime)
     budget = TickBudget(TICK_SECTIONS)
     try:
+        warm_up_status()
         granted = realtime.__enter__()  # after every helper thread started: they keep the ordinary scheduler
         warn_refused("follower", granted)
         while not stop.is_set():

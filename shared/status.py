@@ -59,6 +59,13 @@ def loop_figures(meter: RateMeter, clock, realtime: dict) -> dict[str, float]:
     return figures
 
 
+def warm_up() -> None:
+    """Run the status path once before a loop starts: the first percentile numpy computes in a
+    process imports its machinery (about 8 ms), which must not fall in a tick."""
+    np.percentile(np.arange(4.0), (50, 99))
+    status_message(0, 0, "leader", "ok", {"loop": 1.0})
+
+
 def status_message(seq: int, stamp_ns: int, role: str, state: str, rates_hz: dict[str, float],
                    order_histogram=(0, 0, 0, 0, 0), dropped: int = 0, invalid: int = 0) -> bytes:
     """``rates_hz``: the first ``protocol.MAX_RATES`` entries are sent."""
