@@ -323,13 +323,32 @@ def _snapshot(config: FollowerServiceConfig, state: str, rates: dict, granted: d
             "peer": {"name": "leader", "present": leader_present}}
 
 
+MIN_IDENTIFIED_FRACTION = 0.9
+"""Identification that keeps up with less than this share of its windows is degraded: the
+leader then renders older models, or fades for want of one."""
+
+
 def _identification_counts(pipeline: FollowerPipeline) -> dict:
     counts, worker = pipeline.stream_counts, pipeline.worker
     out = {"models": counts.models, "published": counts.published, "unsendable": counts.unsendable,
            "process": worker is not None}
     if worker is not None:
-        out.update(windows=worker.submitted, coalesced=worker.coalesced, held_back=worker.held_back)
+        due = worker.submitted + worker.held_back  # every window the loop closed
+        out.update(windows=due, handed_over=worker.submitted, coalesced=worker.coalesced, held_back=worker.held_back,
+                   identified_fraction=counts.models / due if due else None)
+    out["degraded_reasons"] = identification_health(out)
     return out
+
+
+def identification_health(counts: dict) -> list[str]:
+    """Why the follower's models do not stand for what its setup should send: identification
+    that kept up with less than ``MIN_IDENTIFIED_FRACTION`` of its windows (a host short of CPU
+    for the process beside the loop). Empty when it kept up (and when it runs in the loop)."""
+    fraction = counts.get("identified_fraction")
+    if fraction is not None and fraction < MIN_IDENTIFIED_FRACTION:
+        return [f"identification kept up with {100 * fraction:.0f} % of its {counts['windows']} windows "
+                f"({counts['held_back']} held back while it was busy)"]
+    return []
 
 
 def _save_recording(path: str, t_s: list, measured: list, true: list | None, target: list) -> None:

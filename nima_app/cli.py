@@ -261,12 +261,15 @@ def _live_view(args: argparse.Namespace):
 
 
 def _warn_if_degraded(role: str, stats: dict) -> None:
-    """A loop that fell short of its rate says so on stderr: its figures are not this setup's."""
+    """A loop that fell short of its rate, or identification that fell behind, says so on
+    stderr: figures from the run are not this setup's."""
     loop = stats["loop"]
     if loop["degraded"]:
         print(f"nima {role}: warning: the {loop['target_hz']:.0f} Hz loop was degraded "
               f"({'; '.join(loop['degraded_reasons'])}); figures from this run do not stand for the setup",
               file=sys.stderr)
+    for reason in stats.get("identification", {}).get("degraded_reasons", ()):
+        print(f"nima {role}: warning: {reason}; the leader rendered older models than this setup sends", file=sys.stderr)
 
 
 def _write_stats(args: argparse.Namespace, stats: dict) -> None:

@@ -159,6 +159,7 @@ def summarize(result: dict, duration_s: float, round_trip_s: float = 0.0) -> dic
             rates[key] = {"msgs_per_s": count / elapsed, "bytes_per_s": nbytes / elapsed}
     total_kbit_s = sum(r["bytes_per_s"] for r in rates.values()) * 8e-3
     degraded = {f"{side} loop: {reason}" for side in ("leader", "follower") for reason in result[side]["loop"]["degraded_reasons"]}
+    degraded |= {f"follower: {reason}" for reason in result["follower"].get("identification", {}).get("degraded_reasons", ())}
     return {"duration_s": duration_s, "keys": rates, "total_kbit_s": total_kbit_s,
             "degraded": bool(degraded), "degraded_reasons": sorted(degraded), "render": render,
             "max_force_n": float(np.max(np.linalg.norm(leader["rendered_n"], axis=1))) if len(t) else 0.0,

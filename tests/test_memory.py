@@ -224,3 +224,30 @@ def test_publishing_on_change_sees_a_change_of_the_law_alone() -> None:
     assert perceptibly_different(replace(model, memory=replace(law, anchor_m=(law.anchor_m[0] + 1e-3, *law.anchor_m[1:]))), model)
     assert perceptibly_different(replace(model, memory=None), model)
     assert not perceptibly_different(replace(model), model)
+
+
+def test_the_law_is_solved_at_its_cadence_and_at_once_when_a_contact_begins_or_ends() -> None:
+    """Fed 10 ms at a time (an identification each), the law is solved again every 20 ms of
+    samples while a contact goes on, the same object in between; the contact's start and end
+    are solved within the batch they happen in; 0 solves at every identification."""
+    t, kin, force = press(np.array([0.004]))
+    for every_s, solves_between in ((0.02, 2), (0.0, 1)):
+        ident = MemoryIdentifier(MemoryConfig(solve_every_s=every_s))
+        laws, contact = [], []
+        for start in range(0, len(t), 20):
+            ident.add_batch(t[start:start + 20], kin[start:start + 20], force[start:start + 20])
+            laws.append(ident.law())
+            contact.append(ident.in_contact)
+        changes = [k for k in range(1, len(laws)) if laws[k] is not laws[k - 1]]
+        began, ended = contact.index(True), len(contact) - contact[::-1].index(True)
+        assert began in changes and ended in changes  # at once, whatever the cadence
+        assert laws[began].in_contact and not laws[ended].in_contact
+        during = [k for k in changes if began < k < ended]
+        assert during and all(b - a == solves_between for a, b in zip(during, during[1:]))
+
+
+def test_an_unchanged_law_is_not_felt_without_comparing_it() -> None:
+    from shared.nima import laws_differ
+
+    model = _identified("nima+memory")
+    assert laws_differ(model, model) is False

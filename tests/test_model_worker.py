@@ -121,3 +121,12 @@ def test_a_worker_that_dies_stops_the_follower() -> None:
                 time.sleep(0.0005)
     finally:
         pipe.close()
+
+
+def test_identification_that_falls_behind_is_reported_degraded() -> None:
+    from follower.service import identification_health
+
+    assert identification_health({"identified_fraction": 0.95, "windows": 1000, "held_back": 20}) == []
+    assert identification_health({"identified_fraction": None}) == []
+    (reason,) = identification_health({"identified_fraction": 0.7, "windows": 1080, "held_back": 308})
+    assert reason == "identification kept up with 70 % of its 1080 windows (308 held back while it was busy)"

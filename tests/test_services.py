@@ -138,5 +138,9 @@ def test_the_summary_says_whether_the_run_was_degraded(services_run) -> None:
         loop = result[side]["loop"]
         assert loop["ticks"] > 0 and 0 < loop["rate_hz"] and loop["late_ticks"] <= loop["ticks"]
         assert loop["degraded"] == bool(loop["degraded_reasons"])
-    reasons = sorted(f"{side} loop: {r}" for side in ("leader", "follower") for r in result[side]["loop"]["degraded_reasons"])
+    reasons = sorted([f"{side} loop: {r}" for side in ("leader", "follower") for r in result[side]["loop"]["degraded_reasons"]]
+                     + [f"follower: {r}" for r in result["follower"]["identification"]["degraded_reasons"]])
     assert summary["degraded"] == bool(reasons) and summary["degraded_reasons"] == reasons
+    ident = result["follower"]["identification"]
+    assert ident["process"] and ident["windows"] == ident["handed_over"] + ident["held_back"]
+    assert ident["models"] + ident["coalesced"] <= ident["handed_over"] <= ident["models"] + ident["coalesced"] + 2  # in flight at the end

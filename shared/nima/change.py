@@ -59,6 +59,8 @@ def laws_differ(new: ImpedanceModel, old: ImpedanceModel, jnd_fraction: float = 
     """Whether the leader would feel ``old``'s long-memory law replaced by ``new``'s (the law
     alone; ``perceptibly_different`` covers the window too)."""
     a, b = new.memory, old.memory
+    if a is b:  # the same law (not solved again since): nothing to feel
+        return False
     if a is None or b is None:
         return (a is None) != (b is None)
     if (a.anchor_m, a.normal_axis, a.normal_sign, a.in_contact) != (b.anchor_m, b.normal_axis, b.normal_sign, b.in_contact):

@@ -92,8 +92,15 @@ class MemoryConfig:
     """… and the larger reached at least this."""
     contact_on_n: float = 0.3
     contact_off_n: float = 0.15
+    solve_every_s: float = 0.02
+    """While samples only accumulate, the law is solved again at most this often (of sample
+    time); a contact's start or end is solved at once. 0: at every identification. The law
+    forgets over ``forgetting_s`` (5 s), so 50 ms of new samples move it little, and each solve
+    (three K-by-K systems) is about a third of an identification's time."""
 
     def __post_init__(self) -> None:
+        if not (self.solve_every_s >= 0 and math.isfinite(self.solve_every_s)):
+            raise ValueError(f"solve_every_s must be >= 0, got {self.solve_every_s}")
         for name in ("knot_spacing_m", "span_m", "forgetting_s", "max_stiffness_n_m", "same_place_m"):
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):
@@ -293,6 +300,9 @@ class MemoryIdentifier:
         self._t_last: float | None = None
         self._law = MemoryLaw.zero()
         self._dirty = False
+        self._urgent = False
+        """A contact began or ended since the last solve: solve at the next ``law()``."""
+        self._solved_t: float | None = None
 
     @property
     def anchor_m(self) -> np.ndarray:
@@ -370,6 +380,7 @@ class MemoryIdentifier:
         self._in_contact = True
         first = not self._touched
         self._touched = True
+        self._urgent = True
         if not first and float(np.linalg.norm(onset_m - self._onset)) <= cfg.same_place_m:
             self._dirty = True
             return
@@ -390,7 +401,7 @@ class MemoryIdentifier:
         ever pushed one way. Out of contact only that axis' law is published: a surface."""
         self._in_contact = False
         self._normal = self._find_normal()
-        self._dirty = True
+        self._dirty = self._urgent = True
 
     def _find_normal(self) -> int | None:
         """The axis whose force was largest and only ever pushed one way, if there is one."""
@@ -402,10 +413,15 @@ class MemoryIdentifier:
         return dominant if one_sided else None
 
     def law(self) -> MemoryLaw:
-        """The current law, projected (slopes, damping) and trimmed to the knots in use."""
-        if self._dirty:
+        """The current law, projected (slopes, damping) and trimmed to the knots in use: solved
+        again when a contact began or ended, or ``solve_every_s`` of samples after the last
+        solve; otherwise the same object as before (which ``laws_differ`` knows at once)."""
+        due = (self._urgent or self._solved_t is None or self._t_last is None
+               or self._t_last - self._solved_t >= self.config.solve_every_s - 1e-6)  # sample times add up inexactly
+        if self._dirty and due:
             self._law = self._solve()
-            self._dirty = False
+            self._dirty = self._urgent = False
+            self._solved_t = self._t_last
         return self._law
 
     def _solve(self) -> MemoryLaw:
