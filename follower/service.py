@@ -55,6 +55,10 @@ class FollowerServiceConfig:
     priority 40 where the kernel permits it (``--set realtime.priority=0``: the ordinary
     scheduler), a 0.2 ms GIL switch interval, the collector frozen. Identification runs in a
     thread of its own beside it (``follower.model_worker``)."""
+    give_way_s: float = 1.0
+    """While identification (in its own process) falls behind, the loop runs under the ordinary
+    scheduler, sharing the CPU with it, until it has kept up for this long; 0: the loop keeps
+    SCHED_FIFO whatever identification gets (``_share_with_identification``)."""
     identification: str = "process"
     """``process``: identification, the change rule and encoding run in a process of their own
     beside the loop (``follower.model_worker``); ``inline``: within the loop's sample that
@@ -82,6 +86,8 @@ class FollowerServiceConfig:
     hardware: HardwareConfig = field(default_factory=HardwareConfig)
 
     def __post_init__(self) -> None:
+        if not (self.give_way_s >= 0 and math.isfinite(self.give_way_s)):
+            raise ValueError(f"give_way_s must be >= 0, got {self.give_way_s}")
         if self.identification not in ("process", "inline"):
             raise ValueError(f"identification must be process or inline, got {self.identification!r}")
         if self.rig not in RIGS:
@@ -219,6 +225,7 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
 
     realtime = RealtimeLoop(config.realtime)
     budget = TickBudget(TICK_SECTIONS)
+    behind_at: tuple[int, float] | None = None  # identification's held-back count and when it last grew
     try:
         warm_up_status()
         granted = realtime.__enter__()  # after every helper thread started: they keep the ordinary scheduler
@@ -263,6 +270,8 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
                 out = pipeline.step(rig.t_s, raw, robot)
                 budget.lap(PIPELINE)
                 now = time.monotonic()
+                if pipeline.worker is not None:
+                    behind_at = _share_with_identification(realtime, pipeline.worker, now, behind_at, config.give_way_s)
                 rec.measured(now, "tip_force_n", pipeline.tip_force_n)
                 if target is not None:
                     rec.measured(now, "target_m", target)
@@ -321,6 +330,28 @@ def _snapshot(config: FollowerServiceConfig, state: str, rates: dict, granted: d
             "link": {"commands/s": round(rates.get("motion_in", 0.0), 1), "invalid": pipeline.motion_filter.invalid,
                      "out of order": pipeline.motion_filter.dropped_out_of_order},
             "peer": {"name": "leader", "present": leader_present}}
+
+
+def _share_with_identification(realtime: RealtimeLoop, worker, now_s: float, behind_at: tuple[int, float] | None,
+                               give_way_s: float) -> tuple[int, float]:
+    """The follower's loop gives way to its identification while that falls behind.
+
+    Under SCHED_FIFO the loop takes a core first whenever it is due; on a host short of CPU
+    (two arms on two cores) identification, under the ordinary scheduler, then gets only what
+    the loops leave, and the models go stale. The follower's loop can afford to wait: it catches
+    up on the sensor's samples when late, and the arm follows commands that arrive every few
+    ms. The leader's haptic loop, which cannot, keeps its priority. So when identification holds
+    a window back, the follower's loop shares the CPU with it (``RealtimeLoop.give_way``) until
+    it has kept up for ``give_way_s`` (0: never). Returns the held-back count seen and when it
+    last grew."""
+    held = worker.held_back
+    if behind_at is None or held != behind_at[0]:
+        if behind_at is not None and give_way_s > 0:
+            realtime.give_way(now_s)
+        return held, now_s
+    if realtime.giving_way and now_s - behind_at[1] >= give_way_s:
+        realtime.take_back(now_s)
+    return behind_at
 
 
 MIN_IDENTIFIED_FRACTION = 0.9

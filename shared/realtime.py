@@ -248,6 +248,7 @@ class RealtimeLoop:
         self.granted: dict = {}
         self._saved: tuple | None = None
         self._latency_fd: int | None = None
+        self._gave_way_at: float | None = None
 
     def _close_latency(self) -> None:
         if self._latency_fd is not None:
@@ -295,9 +296,44 @@ class RealtimeLoop:
                         "gc_frozen": config.freeze_gc, "cpu_latency_us": latency_us, "refused": refused}
         return self.granted
 
+    def give_way(self, now_s: float) -> None:
+        """Run the loop thread under the ordinary scheduler for now (called from the loop): a
+        helper it depends on (the follower's identification) is falling behind, and under the
+        ordinary scheduler the two share the CPU instead of the loop taking it first. Counted in
+        ``granted["gave_way"]``; ``take_back`` restores SCHED_FIFO."""
+        if self.granted.get("scheduler") != "fifo" or self._gave_way_at is not None:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            return
+        self._gave_way_at = now_s
+        self.granted["gave_way"] = self.granted.get("gave_way", 0) + 1
+        self.granted["priority"] = 0
+
+    def take_back(self, now_s: float) -> None:
+        """SCHED_FIFO again after ``give_way``; the time spent without it is in
+        ``granted["gave_way_s"]``."""
+        if self._gave_way_at is None:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.config.priority))
+        except OSError:
+            return
+        self.granted["gave_way_s"] = self.granted.get("gave_way_s", 0.0) + now_s - self._gave_way_at
+        self.granted["priority"] = self.config.priority
+        self._gave_way_at = None
+
+    @property
+    def giving_way(self) -> bool:
+        return self._gave_way_at is not None
+
     def __exit__(self, *exc) -> None:
         if self._saved is None:
             return
+        if self._gave_way_at is not None:
+            self.granted["gave_way_s"] = self.granted.get("gave_way_s", 0.0) + time.monotonic() - self._gave_way_at
+            self._gave_way_at = None
         policy, cpus, switch, _ = self._saved
         self._saved = None
         self._close_latency()

@@ -153,3 +153,18 @@ def test_recent_periods_and_wake_lateness(fake_time: FakeTime, monkeypatch) -> N
     assert np.allclose(clock.recent_periods_ms(5), 1.0) and len(clock.recent_periods_ms(50)) == 8
     stats = clock.stats()
     assert stats["wake_late_p99_ms"] == pytest.approx(0.2) and stats["late_ticks"] == 0
+
+
+def test_the_loop_gives_way_and_takes_its_priority_back() -> None:
+    realtime = RealtimeLoop(RealtimeConfig(priority=10, cpu_latency_us=None, freeze_gc=False))
+    with realtime as granted:
+        if granted["scheduler"] != "fifo":
+            realtime.give_way(0.0)  # nothing to give: an ordinary thread stays one
+            assert not realtime.giving_way and "gave_way" not in granted
+            return
+        realtime.give_way(1.0)
+        assert realtime.giving_way and _policy()[0] == os.SCHED_OTHER and granted["priority"] == 0
+        realtime.give_way(1.5)  # already giving way: counted once
+        realtime.take_back(3.0)
+        assert not realtime.giving_way and _policy() == (os.SCHED_FIFO, 10) and granted["priority"] == 10
+        assert granted["gave_way"] == 1 and granted["gave_way_s"] == pytest.approx(2.0)

@@ -130,3 +130,44 @@ def test_identification_that_falls_behind_is_reported_degraded() -> None:
     assert identification_health({"identified_fraction": None}) == []
     (reason,) = identification_health({"identified_fraction": 0.7, "windows": 1080, "held_back": 308})
     assert reason == "identification kept up with 70 % of its 1080 windows (308 held back while it was busy)"
+
+
+class _Loop:
+    """The part of ``RealtimeLoop`` the follower's policy uses, recorded."""
+
+    def __init__(self) -> None:
+        self.giving_way, self.calls = False, []
+
+    def give_way(self, now_s: float) -> None:
+        self.giving_way = True
+        self.calls.append(("give_way", now_s))
+
+    def take_back(self, now_s: float) -> None:
+        self.giving_way = False
+        self.calls.append(("take_back", now_s))
+
+
+class _Worker:
+    held_back = 0
+
+
+def test_the_follower_loop_gives_way_while_identification_falls_behind() -> None:
+    from follower.service import _share_with_identification
+
+    loop, worker = _Loop(), _Worker()
+    seen = _share_with_identification(loop, worker, 0.0, None, 1.0)  # the first look: nothing to compare
+    for t in (0.1, 0.2):
+        seen = _share_with_identification(loop, worker, t, seen, 1.0)
+    assert loop.calls == []
+    worker.held_back = 1  # a window held back: share the CPU
+    seen = _share_with_identification(loop, worker, 0.3, seen, 1.0)
+    worker.held_back = 2
+    seen = _share_with_identification(loop, worker, 0.9, seen, 1.0)  # behind again: the second wait starts here
+    seen = _share_with_identification(loop, worker, 1.8, seen, 1.0)
+    assert loop.calls == [("give_way", 0.3), ("give_way", 0.9)] and loop.giving_way
+    seen = _share_with_identification(loop, worker, 2.0, seen, 1.0)  # kept up for 1 s: FIFO again
+    assert loop.calls[-1] == ("take_back", 2.0) and not loop.giving_way
+    never = _Loop()
+    worker.held_back = 3
+    _share_with_identification(never, worker, 2.1, seen, 0.0)
+    assert never.calls == []
