@@ -208,8 +208,8 @@ class RealtimeConfig:
     ``cpu_latency_us``: while the loop runs, ask the kernel's power management (PM QoS,
     ``/dev/cpu_dma_latency``, as cyclictest does) to keep the cores out of idle states slower to
     leave than this; 0 keeps them in the shallowest. A core woken from a deep idle state starts
-    the loop's tick tens to hundreds of µs late (on this machine the wake p99 goes from 0.15 to
-    0.04 ms). It costs power, not CPU time. None leaves the idle states alone.
+    the loop's tick tens to hundreds of µs late (``bench/bench_loop.py`` measures the
+    difference). It costs power, not CPU time. None leaves the idle states alone.
     """
 
     priority: int = 40
