@@ -84,7 +84,7 @@ def run(strategy: str, load: str, seconds: float) -> np.ndarray:
     realtime = RealtimeLoop(RealtimeConfig(cpu_latency_us=0 if strategy == "fifo+idle" else None)) if strategy.startswith("fifo") else None
     try:
         if realtime is not None:
-            granted = realtime.__enter__()
+            granted = realtime.apply()
             if granted["refused"]:
                 print(f"  ({strategy}: refused {'; '.join(granted['refused'])})")
         end = seconds
@@ -92,7 +92,7 @@ def run(strategy: str, load: str, seconds: float) -> np.ndarray:
             np.tanh(work @ work.T).sum()  # about a render's worth of numpy
     finally:
         if realtime is not None:
-            realtime.__exit__(None, None, None)
+            realtime.restore()
         stop.set()
         for p, pstop in procs:
             pstop.set()

@@ -32,6 +32,7 @@ from follower.world import SurgicalWorld, WorldConfig
 from shared import keys
 from shared.files import save_npz
 from shared.nima import IdentifyConfig
+from shared.console import loop_view
 from shared.presence import Presence
 from shared.realtime import Inbox, LoopClock, RealtimeConfig, RealtimeLoop, TickBudget, warn_refused
 from shared.recording import open_recorder
@@ -54,7 +55,7 @@ class FollowerServiceConfig:
     """How the loop thread is kept on time (``shared.realtime.RealtimeConfig``): SCHED_FIFO
     priority 40 where the kernel permits it (``--set realtime.priority=0``: the ordinary
     scheduler), a 0.2 ms GIL switch interval, the collector frozen. Identification runs in a
-    thread of its own beside it (``follower.model_worker``)."""
+    process of its own beside it (``identification``)."""
     give_way_s: float = 1.0
     """While identification (in its own process) falls behind, the loop runs under the ordinary
     scheduler, sharing the CPU with it, until it has kept up for this long; 0: the loop keeps
@@ -228,7 +229,7 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
     behind_at: tuple[int, float] | None = None  # identification's held-back count and when it last grew
     try:
         warm_up_status()
-        granted = realtime.__enter__()  # after every helper thread started: they keep the ordinary scheduler
+        granted = realtime.apply()  # after every helper thread started: they keep the ordinary scheduler
         warn_refused("follower", granted)
         while not stop.is_set():
             t = clock.mark() if rig.paced else clock.wait()
@@ -249,7 +250,7 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
                 status_sent[0] += 1
                 status_sent[1] += len(status)
                 if on_status is not None:
-                    on_status(_snapshot(config, state, rates, granted, pipeline, clock.period_s, leader.alive.is_set()))
+                    on_status(_snapshot(config, state, rates, pipeline, clock.period_s, leader.alive.is_set()))
             budget.lap(STATUS)
             # A paced rig's step waits for the sensor: one sample per pass keeps commands fresh.
             due = samples + 1 if rig.paced else int(t * rig.rate_hz)
@@ -289,7 +290,7 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
                         record_true.append(rig.true_tip_force_n)
                 budget.lap(OUTPUT)
     finally:
-        realtime.__exit__(None, None, None)
+        realtime.restore()
         # The model stream and the token go first: the leader fades out while the rig closes.
         token.undeclare()
         subscriber.drain(on_motion, limit=subscriber.capacity)  # what arrived after the last tick: received, pending
@@ -317,13 +318,11 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
             "estopped": pipeline.estopped, "clamped": pipeline.counters.clamped}
 
 
-def _snapshot(config: FollowerServiceConfig, state: str, rates: dict, granted: dict, pipeline: FollowerPipeline, period_s: float,
+def _snapshot(config: FollowerServiceConfig, state: str, rates: dict, pipeline: FollowerPipeline, period_s: float,
               leader_present: bool) -> dict:
     """The loop's health for the live view (``shared.console``)."""
     worker = pipeline.worker
-    return {"role": "follower", "arm": config.arm, "state": state,
-            "loop": {"rate_hz": rates.get("loop"), "target_hz": 1.0 / period_s, "p99_ms": rates.get("loop_p99_ms"),
-                     "late_per_s": rates.get("loop_late", 0.0), "fifo_priority": granted.get("priority", 0)},
+    return {"role": "follower", "arm": config.arm, "state": state, "loop": loop_view(rates, 1.0 / period_s),
             "force": {"tip": pipeline.tip_force_n.tolist()},
             **({"identification": {"models": pipeline.stream_counts.models, "sent/s": round(rates.get("impedance", 0.0), 1),
                                    "joined": worker.coalesced, "held back": worker.held_back}} if worker is not None else {}),

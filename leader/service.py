@@ -23,6 +23,7 @@ from leader.pipeline import LeaderConfig, LeaderPipeline
 from shared import keys, protocol
 from shared.files import save_npz
 from shared.nima import FeedbackMethod, RenderConfig
+from shared.console import loop_view
 from shared.presence import Presence
 from shared.realtime import Latest, LoopClock, RealtimeConfig, RealtimeLoop, TickBudget, warn_refused
 from shared.recording import open_recorder
@@ -138,7 +139,7 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     budget = TickBudget(TICK_SECTIONS)
     try:
         warm_up_status()
-        granted = realtime.__enter__()  # after every helper thread started: they keep the ordinary scheduler
+        granted = realtime.apply()  # after every helper thread started: they keep the ordinary scheduler
         warn_refused("leader", granted)
         while not stop.is_set():
             t_loop = clock.wait()
@@ -205,7 +206,7 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
                 status_sent[0] += 1
                 status_sent[1] += len(status)
                 if on_status is not None:
-                    on_status(_snapshot(config, health, rates, granted, pipeline, t, presence.alive.is_set()))
+                    on_status(_snapshot(config, health, rates, pipeline, t, presence.alive.is_set()))
             budget.lap(STATUS)
             if config.record:
                 rec_t.append(time.monotonic())
@@ -213,7 +214,7 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
                 rec_held.append(state.held)
             budget.lap(OUTPUT)
     finally:
-        realtime.__exit__(None, None, None)
+        realtime.restore()
         for ring, on_payload in rings:  # what arrived after the last tick is received, and pending
             ring.drain(on_payload, limit=ring.capacity)
         device.close()
@@ -246,14 +247,12 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     }
 
 
-def _snapshot(config: LeaderServiceConfig, state: str, rates: dict, granted: dict, pipeline: LeaderPipeline, t_s: float,
+def _snapshot(config: LeaderServiceConfig, state: str, rates: dict, pipeline: LeaderPipeline, t_s: float,
               follower_present: bool) -> dict:
     """The loop's health for the live view (``shared.console``)."""
     age = pipeline.model_age_s(t_s)
     model = pipeline.model
-    return {"role": "leader", "arm": config.arm, "state": state,
-            "loop": {"rate_hz": rates.get("loop"), "target_hz": 1000.0, "p99_ms": rates.get("loop_p99_ms"),
-                     "late_per_s": rates.get("loop_late", 0.0), "fifo_priority": granted.get("priority", 0)},
+    return {"role": "leader", "arm": config.arm, "state": state, "loop": loop_view(rates, 1000.0),
             **({} if config.method == "dfr" else {"model": {"age_ms": None if age is None else 1e3 * age,
                                                           "orders": None if model is None else model.orders,
                                                           "law": model is not None and model.memory is not None}}),

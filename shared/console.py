@@ -23,6 +23,13 @@ from shared.realtime import make_thread_ordinary
 REFRESH_S = 0.5
 
 
+def loop_view(rates: dict[str, float], target_hz: float) -> dict:
+    """A snapshot's ``loop`` part from the figures a service's status carries
+    (``shared.status.loop_figures`` and its rate meter)."""
+    return {"rate_hz": rates.get("loop"), "target_hz": target_hz, "p99_ms": rates.get("loop_p99_ms"),
+            "late_per_s": rates.get("loop_late", 0.0), "fifo_priority": rates.get("loop_fifo_priority", 0.0)}
+
+
 def render_snapshot(snapshot: dict):
     """The view of one snapshot, as a rich renderable (a table of a few rows)."""
     from rich.table import Table

@@ -256,6 +256,14 @@ class RealtimeLoop:
             self._latency_fd = None
 
     def __enter__(self) -> dict:
+        return self.apply()
+
+    def __exit__(self, *exc) -> None:
+        self.restore()
+
+    def apply(self) -> dict:
+        """What ``with`` does on entry, for a loop whose ``try``/``finally`` already exists:
+        ``restore`` in its ``finally``. Returns ``granted``."""
         config, refused = self.config, []
         saved_policy = saved_cpus = None
         try:
@@ -286,7 +294,7 @@ class RealtimeLoop:
             except OSError as e:
                 self._close_latency()
                 refused.append(f"CPU idle latency {config.cpu_latency_us} us ({PM_QOS_CPU_LATENCY}): {e.strerror or e}")
-        self._saved = (saved_policy, saved_cpus, sys.getswitchinterval(), gc.isenabled())
+        self._saved = (saved_policy, saved_cpus, sys.getswitchinterval())
         if config.switch_interval_s is not None:
             sys.setswitchinterval(config.switch_interval_s)
         if config.freeze_gc:
@@ -328,13 +336,14 @@ class RealtimeLoop:
     def giving_way(self) -> bool:
         return self._gave_way_at is not None
 
-    def __exit__(self, *exc) -> None:
+    def restore(self) -> None:
+        """Undo ``apply`` (nothing if it did not run)."""
         if self._saved is None:
             return
         if self._gave_way_at is not None:
             self.granted["gave_way_s"] = self.granted.get("gave_way_s", 0.0) + time.monotonic() - self._gave_way_at
             self._gave_way_at = None
-        policy, cpus, switch, _ = self._saved
+        policy, cpus, switch = self._saved
         self._saved = None
         self._close_latency()
         if self.config.freeze_gc:

@@ -13,7 +13,7 @@ import sys
 from rich.console import Console
 
 from nima_app.services_demo import free_port
-from shared.console import LiveView, render_snapshot
+from shared.console import LiveView, loop_view, render_snapshot
 
 from nimaproc import spawn, stop_all
 
@@ -81,3 +81,9 @@ def test_a_service_on_a_terminal_shows_the_view_and_a_piped_one_prints_plain_lin
     assert "nima leader left" in plain and "of 1000 Hz" in plain and "rendered" in plain and "follower" in plain
     assert re.search(r"orders [1-5]/[1-5]/[1-5]", plain)
     assert "\x1b" not in follower_out  # piped: no view
+
+
+def test_the_loop_line_is_made_from_the_status_figures() -> None:
+    rates = {"loop_fifo_priority": 40.0, "loop_p99_ms": 1.19, "loop": 998.0, "loop_late": 20.0, "motion": 150.0}
+    assert loop_view(rates, 1000.0) == SNAPSHOT["loop"]
+    assert loop_view({}, 1000.0)["rate_hz"] is None  # before the first interval: "starting"
