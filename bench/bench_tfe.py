@@ -7,9 +7,10 @@ numpy (what the follower runs) and in torch eager.
   ``NumpyTFE.predict`` per sample;
 * thesis, torch: the same network in torch eager, single threaded, under ``inference_mode``, the
   input tensor made per call (as a loop would have to);
-* temporal: ``TFEExtractor.extract`` of a temporal TFE (3 × 64 ReLU with its linear path, random
-  weights): the feature vector from the sample and its history (``follower.tfe.features``), the
-  forward pass and the turn into the world frame — all of what the follower pays per sample.
+* temporal: ``TFEExtractor.extract`` of a temporal TFE as ``nima train-tfe`` makes it (its
+  members, 3 × 64 ReLU with a linear path each, random weights, averaged in one network): the
+  feature vector from the sample and its history (``follower.tfe.features``), the forward pass
+  and the turn into the world frame — all of what the follower pays per sample.
 
 All run interleaved in the same process on the same samples, one call per sample, as in the
 follower's 2 kHz loop (a 500 µs period). The ratios to the thesis' numpy pass are what to read;
@@ -35,8 +36,9 @@ def main(argv: list[str] | None = None) -> None:
 
     from follower.tfe.extractor import TFEExtractor
     from follower.tfe.features import HistorySpec
-    from follower.tfe.inference import NumpyTFE
+    from follower.tfe.inference import NumpyTFE, ensemble_params
     from follower.tfe.network import SkipMLP, TFEConfig, TFEModule, build_mlp, export_params
+    from nima_app.train_tfe import TEMPORAL_MEMBERS
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -53,10 +55,11 @@ def main(argv: list[str] | None = None) -> None:
     thesis = TFEModule(build_mlp(thesis_cfg), x.mean(0), x.std(0), np.zeros(3), np.ones(3)).eval()
     thesis_np = NumpyTFE(export_params(thesis, thesis_cfg))
     spec = HistorySpec()
-    temporal_cfg = TFEConfig(hidden_layers=3, linear_skip=True)
-    temporal = TFEModule(SkipMLP(build_mlp(temporal_cfg, spec.width), torch.nn.Linear(spec.width, 3, bias=False)),
+    temporal_cfg = TFEConfig(hidden_layers=3, linear_skip=True, members=TEMPORAL_MEMBERS)
+    members = [TFEModule(SkipMLP(build_mlp(temporal_cfg, spec.width), torch.nn.Linear(spec.width, 3, bias=False)),
                          np.zeros(spec.width), np.ones(spec.width), np.zeros(3), np.ones(3)).eval()
-    temporal_extractor = TFEExtractor(NumpyTFE(export_params(temporal, temporal_cfg, spec)))
+               for _ in range(temporal_cfg.members)]
+    temporal_extractor = TFEExtractor(NumpyTFE(ensemble_params([export_params(m, temporal_cfg, spec) for m in members])))
 
     def run_thesis_numpy() -> float:
         t0 = time.perf_counter()
@@ -95,7 +98,8 @@ def main(argv: list[str] | None = None) -> None:
     base = medians["thesis, numpy"]
     print(f"{n} single-sample extractions × {args.rounds} rounds; thesis numpy / torch max relative difference {rel:.2e}")
     print(f"temporal TFE: {spec.width} features ({len(spec.lags_s)} windows, {len(spec.play_widths_m)} play widths) "
-          f"→ {temporal_cfg.hidden_layers} × {temporal_cfg.hidden_units} ReLU + linear path → 3")
+          f"→ {temporal_cfg.members} × ({temporal_cfg.hidden_layers} × {temporal_cfg.hidden_units} ReLU + linear path), "
+          f"averaged → 3")
     for name, value in medians.items():
         rounds = ", ".join(f"{t:.1f}" for t in times[name])
         print(f"  {name:<20} median {value:7.2f} µs/sample  {value / base:5.2f} × thesis numpy  "

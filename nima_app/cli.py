@@ -567,7 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train-tfe", help="train the tip-force extractors (torch) and export them for the follower",
                        description="Trains the temporal TFE (the current sample, a 40 ms history and hysteresis states; "
-                                   "3 x 64 ReLU) and the thesis' TFE (7 inputs: sensor force + quaternion; 11 x 64 ReLU), and "
+                                   "two 3 x 64 ReLU networks averaged, one with --quick) and the thesis' TFE (7 inputs: sensor force + quaternion; 11 x 64 ReLU), and "
                                    "fits the physics baseline, each on the block split and on the thesis' per-sample random "
                                    "split, on the simulated experiment or a recording; exports them for numpy inference and "
                                    "reports each on its test split, on another path and without contact.")

@@ -6,8 +6,9 @@ Data: the simulated experiment (2) of §3.3.4 (25 000 samples; ``--quick``: 5 00
 Three extractors, each fitted twice, once on each split of the same samples:
 
 * ``temporal`` — the temporal TFE: the current sample, a tapped 40 ms history and play-operator
-  hysteresis states (``follower.tfe.features``) → 3 × 64 ReLU → 3. It needs the recording at
-  the sensor's rate with the tip position (every simulated experiment has it);
+  hysteresis states (``follower.tfe.features``) → 3 × 64 ReLU → 3, two such networks from
+  different starting weights averaged (one with ``--quick``). It needs the recording at the
+  sensor's rate with the tip position (every simulated experiment has it);
 * ``thesis``   — the thesis' network: 7 inputs (sensor force, quaternion; ``--with-velocity``
   adds the tip velocity) → 11 × 64 ReLU → 3, the reference row;
 * ``physics``  — the physics baseline: offset, weight, Coulomb + viscous trocar friction by
@@ -33,6 +34,8 @@ from pathlib import Path
 import numpy as np
 
 SPLITS = ("block", "random")
+TEMPORAL_MEMBERS = 2
+"""Networks averaged in the temporal TFE (``TFEConfig.members``); ``--quick`` trains one."""
 EXTRACTORS = ("temporal", "thesis", "physics")
 
 
@@ -115,7 +118,7 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
         sets["no_contact"] = _inputs(simulate(samples=n_other, seed=seed, contact=False, path_seed=seed + 99), with_velocity, spec)
 
     def config_for(name: str, block: int) -> TFEConfig:
-        shape = dict(hidden_layers=3, linear_skip=True) if name == "temporal" else {}
+        shape = dict(hidden_layers=3, linear_skip=True, members=1 if quick else TEMPORAL_MEMBERS) if name == "temporal" else {}
         return TFEConfig(seed=seed, max_epochs=40 if quick else 1000, patience=10 if quick else 30, split_block=block, **shape)
 
     def fit_network(name: str, split: str, block: int):
@@ -123,7 +126,8 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
         full = sets["data"]
         x = full.temporal if name == "temporal" else full.thesis
         y = np.einsum("nji,nj->ni", full.rotations, full.y) if name == "temporal" else full.y  # sensor frame
-        with tqdm(total=config.max_epochs, desc=f"{name}, {split} split", unit="epoch", disable=None, leave=False) as bar:
+        with tqdm(total=config.max_epochs * config.members, desc=f"{name}, {split} split", unit="epoch", disable=None,
+                  leave=False) as bar:
             def progress(epoch: int, train_loss: float, val_loss: float) -> None:
                 bar.update(1)
                 bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
@@ -153,6 +157,8 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
                 model = NumpyTFE(result.params)
                 entry = {"epochs": int(result.epochs_run), "best_epoch": int(result.best_epoch),
                          "wall_time_s": float(result.wall_time_s)}
+                if len(result.member_epochs) > 1:
+                    entry["member_epochs"] = [int(e) for e in result.member_epochs]
                 if split == "block":
                     curves[name] = result
             test_set = _subset(sets["data"], part.test)
@@ -206,7 +212,8 @@ def _print_report(report: dict) -> None:
     for name, splits in report["extractors"].items():
         for split, entry in splits.items():
             cells = [fmt(entry[key]["mae_n"]) if key in entry else "—" for key, _ in columns]
-            extra = f"  ({entry['epochs']} epochs)" if "epochs" in entry else ""
+            epochs = entry.get("member_epochs", [entry["epochs"]] if "epochs" in entry else [])
+            extra = f"  ({' + '.join(str(e) for e in epochs)} epochs)" if epochs else ""
             print(f"  {name:<10} {split:<7} " + " ".join(f"{c:>17}" for c in cells) + extra)
 
 

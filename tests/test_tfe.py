@@ -212,6 +212,34 @@ def test_training_is_deterministic(net) -> None:
     assert not np.array_equal(a.history.val, c.history.val)
 
 
+def test_an_ensemble_is_its_members_mean_in_one_network(net) -> None:
+    """Members share the split and differ in their starting weights; the exported network is
+    exactly the mean of theirs, and the first member is the single network of the same seed."""
+    from follower.tfe.inference import ensemble_params
+
+    x, y = _problem(n=800)
+    cfg = net.TFEConfig(hidden_layers=2, hidden_units=16, max_epochs=6, seed=5, linear_skip=True)
+    single = net.train(x, y, cfg)
+    both = net.train(x, y, net.TFEConfig(**{**cfg.__dict__, "members": 2}))
+    np.testing.assert_array_equal(both.split.test, single.split.test)
+    np.testing.assert_array_equal(both.history.val, single.history.val)
+    assert len(both.member_epochs) == 2 and both.params.hidden_sizes == (32, 32)
+    members = [net.export_params(m, cfg) for m in both.model.members]
+    for wa, wb in zip(members[0].weights, single.params.weights):
+        np.testing.assert_array_equal(wa, wb)
+    assert not np.array_equal(members[0].weights[0], members[1].weights[0])
+    mean = (NumpyTFE(members[0]).predict(x[:50]) + NumpyTFE(members[1]).predict(x[:50])) / 2
+    model = NumpyTFE(both.params)
+    np.testing.assert_allclose(model.predict(x[:50]), mean, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.array([model.predict(xi) for xi in x[:50]]), mean, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(net.torch_predict(both.model, x[:50]), mean, rtol=1e-4, atol=1e-4)
+    assert both.params.config["members"] == 2
+    with pytest.raises(ValueError, match="different numbers of layers"):
+        ensemble_params([_random_params((16, 16)), _random_params((16,))])
+    with pytest.raises(ValueError, match="no members"):
+        ensemble_params([])
+
+
 def test_early_stopping_restores_the_best_epoch(net) -> None:
     # Targets unrelated to the inputs: the validation loss stops improving at once, and the
     # network then over-fits the training split.
@@ -233,7 +261,7 @@ def test_early_stopping_restores_the_best_epoch(net) -> None:
 
 def test_config_validation(net) -> None:
     for bad in ({"hidden_layers": 0}, {"hidden_units": -1}, {"learning_rate": 0.0}, {"batch_size": 0},
-                {"max_epochs": 0}, {"patience": 0}, {"split_block": 0}, {"split": (0.7, 0.2, 0.2)}, {"split": (0.9, 0.1, 0.0)},
+                {"max_epochs": 0}, {"patience": 0}, {"members": 0}, {"split_block": 0}, {"split": (0.7, 0.2, 0.2)}, {"split": (0.9, 0.1, 0.0)},
                 {"seed": -1}):
         with pytest.raises(ValueError):
             net.TFEConfig(**bad)

@@ -73,8 +73,8 @@ def test_before_the_first_sample_the_history_is_that_sample_held_still() -> None
 def test_plays_remember_the_last_reversal_through_a_rest() -> None:
     feats = TemporalFeatures(SPEC)
     q = np.array([1.0, 0.0, 0.0, 0.0])  # sensor frame = world frame
-    plays = slice(SAMPLE_WIDTH + 6 * len(SPEC.lags_s), None)
     n = len(SPEC.play_widths_m)
+    plays = slice(SAMPLE_WIDTH + 6 * len(SPEC.lags_s), SAMPLE_WIDTH + 6 * len(SPEC.lags_s) + 3 * n)
     z = 0.0
     feats.push(np.zeros(3), q, np.zeros(3), np.zeros(3))
     for _ in range(200):  # 100 µm out along the shaft (+z), then a rest
@@ -95,10 +95,50 @@ def test_plays_remember_the_last_reversal_through_a_rest() -> None:
     assert np.all(np.abs(f[plays]) <= 1.0 + 1e-12)
 
 
+def _diagonal_then_rest(spec: HistorySpec, angle_rad: float, travel_m: float = 2e-4, speed_m_s: float = 0.002):
+    """The features after the tip moved ``travel_m`` across the shaft at ``angle_rad`` from
+    sensor x (before the rest), and after it then rested a second."""
+    feats = TemporalFeatures(spec)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    direction = np.array([np.cos(angle_rad), np.sin(angle_rad), 0.0])
+    steps = int(round(travel_m / speed_m_s * spec.rate_hz))
+    for k in range(steps + 1):
+        pos = direction * travel_m * k / steps
+        moving = feats.push(np.zeros(3), q, speed_m_s * direction, pos).copy()
+    for _ in range(int(spec.rate_hz)):
+        rested = feats.push(np.zeros(3), q, np.zeros(3), pos)
+    return moving, rested
+
+
+def test_a_vector_play_remembers_which_way_the_shaft_was_pushed_across() -> None:
+    plays = slice(SAMPLE_WIDTH + 6 * len(SPEC.lags_s), SAMPLE_WIDTH + 6 * len(SPEC.lags_s) + 3 * len(SPEC.play_widths_m))
+    n = len(SPEC.play_widths_m)
+    widths = np.array(SPEC.play_widths_m)
+    for angle in (0.3, 1.0, 2.5):
+        _, rested = _diagonal_then_rest(SPEC, angle)
+        xyz = rested[plays].reshape(3, n)
+        saturated = widths < 2e-4
+        # the narrow plays point the way the tip went, at full length; the wide ones hold the travel
+        np.testing.assert_allclose(np.arctan2(xyz[1], xyz[0])[saturated], angle, atol=1e-9)
+        np.testing.assert_allclose(np.hypot(xyz[0], xyz[1])[saturated], 1.0, atol=1e-9)
+        np.testing.assert_allclose(np.hypot(xyz[0], xyz[1])[~saturated], 2e-4 / widths[~saturated], rtol=1e-6)
+        assert np.all(xyz[2] == 0.0)
+    # Scalar plays along x and y (files written before vector plays) both saturate: 45°, whatever it was.
+    old = HistorySpec(vector_plays=False)
+    _, rested = _diagonal_then_rest(old, 0.3)
+    xyz = rested[SAMPLE_WIDTH + 6 * len(old.lags_s):].reshape(3, n)
+    np.testing.assert_allclose(np.arctan2(xyz[1], xyz[0])[widths < 5e-5], np.pi / 4, atol=1e-9)
+
+
 def test_history_spec_validates_and_round_trips() -> None:
     assert HistorySpec.from_dict(SPEC.to_dict()) == SPEC
     assert SPEC.width == SAMPLE_WIDTH + 6 * 5 + 3 * 4
-    for bad in (dict(rate_hz=0.0), dict(lags_s=(0.01, 0.01)), dict(lags_s=(-0.01,)), dict(play_widths_m=(0.0,))):
+    # a file written before vector plays: scalar plays
+    before = HistorySpec.from_dict({"rate_hz": 2000.0, "lags_s": [0.0025, 0.005], "play_widths_m": [1e-5]})
+    assert before == HistorySpec(2000.0, (0.0025, 0.005), (1e-5,), vector_plays=False)
+    assert before.width == SAMPLE_WIDTH + 6 * 2 + 3
+    for bad in (dict(rate_hz=0.0), dict(lags_s=(0.01, 0.01)), dict(lags_s=(-0.01,)), dict(play_widths_m=(0.0,)),
+                dict(vector_plays=1)):
         with pytest.raises(ValueError, match="history"):
             HistorySpec(**bad)
     with pytest.raises(ValueError, match="expected rate_hz"):

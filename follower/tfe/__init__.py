@@ -16,7 +16,8 @@ Modules:
 - ``network``   — training with torch (``train``, ``TFEConfig``, ``plot_loss_curve``); torch is
   needed only here, installed with the ``train`` extra.
 - ``inference`` — the export format (``save_model``) and ``NumpyTFE``, the forward pass in numpy
-  that the follower runs in its 2 kHz loop, without torch.
+  that the follower runs in its 2 kHz loop, without torch; ``ensemble_params``, several networks
+  averaged in one.
 - ``features``  — the temporal TFE's inputs, the same code offline and in the follower.
 - ``extractor`` — trained extractors (either network, the physics baseline) as follower extractors.
 - ``dataset``   — the thesis' experiments on the simulated world, and real recordings (CSV).

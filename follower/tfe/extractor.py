@@ -37,7 +37,8 @@ class TFEExtractor(_NothingToTare):
         if model.params.history is not None:
             from follower.tfe.features import HistorySpec, TemporalFeatures
 
-            self.features = TemporalFeatures(HistorySpec.from_dict(model.params.history))
+            # the features are written straight into the network's input
+            self.features = TemporalFeatures(HistorySpec.from_dict(model.params.history), out=model.input)
 
     @classmethod
     def load(cls, path) -> "TFEExtractor":
@@ -52,8 +53,8 @@ class TFEExtractor(_NothingToTare):
         if self.features is not None:
             if tip_pos_m is None:
                 raise ValueError("the temporal TFE needs the tip position of every sample")
-            sensor_frame = self.model.predict(self.features.push(raw_n, quat_wxyz, tip_vel_m_s, tip_pos_m))
-            return self.features.to_world(sensor_frame)
+            self.features.push(raw_n, quat_wxyz, tip_vel_m_s, tip_pos_m)
+            return self.features.to_world(self.model.predict_input())
         q = np.asarray(quat_wxyz, dtype=float)
         if self._last_quat is not None and float(np.dot(q, self._last_quat)) < 0.0:
             q = -q

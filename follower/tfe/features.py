@@ -14,11 +14,18 @@ sensor's frame (z along the shaft, where the seal's friction acts):
   velocity — the receptive field of a small temporal convolution with average pooling, whose
   first layer is the network's first layer. The means average the sensor's noise away where the
   force does not change, which the current sample alone cannot;
-* play (backlash) operators on the tip's displacement along each axis, one per width in
-  ``play_widths_m``, each scaled to −1 … 1. A play operator's output is the displacement since
-  the last reversal, saturated at its width: rate-independent memory that lasts through any
-  rest. Sums of plays are the Prandtl–Ishlinskii model of hysteresis (Brokate and Sprekels,
-  *Hysteresis and Phase Transitions*, 1996); here the network weighs them.
+* play (backlash) operators on the tip's displacement, one per width in ``play_widths_m``,
+  each scaled to −1 … 1. A play operator's output is the displacement since the last reversal,
+  saturated at its width: rate-independent memory that lasts through any rest. Sums of plays are
+  the Prandtl–Ishlinskii model of hysteresis (Brokate and Sprekels, *Hysteresis and Phase
+  Transitions*, 1996); here the network weighs them. Along the shaft (sensor z) the play is a
+  scalar. Across it (sensor x, y) it is, with ``vector_plays``, one isotropic vector play per
+  width: the displacement vector since the motion last turned back, its length saturated at the
+  width (a vector play operator, as in Bergqvist, "Magnetic vector hysteresis model with dry
+  friction-like pinning", Physica B 233 (1997) 342–347). The seal is a
+  ring around the shaft, so a shaft that moved diagonally and stopped is held diagonally; two
+  scalar plays along x and y both saturate and say 45° whatever the direction was. Without
+  ``vector_plays`` (files written before it) x and y have a scalar play each.
 
 The network gives the tip force in the sensor frame too; ``TemporalFeatures.to_world`` turns it
 into the world frame with the sample's rotation. In that frame the load is nearly linear in the
@@ -50,6 +57,8 @@ class HistorySpec:
     """The sensor's rate: ``push`` is called once per sample at this rate."""
     lags_s: tuple[float, ...] = (0.0025, 0.005, 0.01, 0.02, 0.04)
     play_widths_m: tuple[float, ...] = (1e-5, 4e-5, 1.6e-4, 6.4e-4)
+    vector_plays: bool = True
+    """Across the shaft, one isotropic vector play per width instead of a scalar play per axis."""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.rate_hz, (int, float)) and math.isfinite(self.rate_hz) and self.rate_hz > 0):
@@ -60,6 +69,8 @@ class HistorySpec:
             raise ValueError(f"history: lags_s must be distinct positive lags of at least one sample, got {self.lags_s!r}")
         if not all(math.isfinite(v) and v > 0 for v in widths):
             raise ValueError(f"history: play_widths_m must be positive, got {self.play_widths_m!r}")
+        if not isinstance(self.vector_plays, bool):
+            raise ValueError(f"history: vector_plays must be true or false, got {self.vector_plays!r}")
         object.__setattr__(self, "lags_s", lags)
         object.__setattr__(self, "play_widths_m", widths)
 
@@ -76,39 +87,63 @@ class HistorySpec:
         return SAMPLE_WIDTH + 6 * len(self.lags_s) + 3 * len(self.play_widths_m)
 
     def to_dict(self) -> dict:
-        return {"rate_hz": float(self.rate_hz), "lags_s": list(self.lags_s), "play_widths_m": list(self.play_widths_m)}
+        return {"rate_hz": float(self.rate_hz), "lags_s": list(self.lags_s), "play_widths_m": list(self.play_widths_m),
+                "vector_plays": self.vector_plays}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "HistorySpec":
-        if not isinstance(data, Mapping) or set(data) != {"rate_hz", "lags_s", "play_widths_m"}:
-            raise ValueError(f"history: expected rate_hz, lags_s and play_widths_m, got {data!r}")
+        """The spec a file recorded; one without ``vector_plays`` was written before it: scalar plays."""
+        keys = {"rate_hz", "lags_s", "play_widths_m"}
+        if not isinstance(data, Mapping) or not keys <= set(data) <= keys | {"vector_plays"}:
+            raise ValueError(f"history: expected rate_hz, lags_s, play_widths_m and vector_plays, got {data!r}")
         try:
-            return cls(float(data["rate_hz"]), tuple(data["lags_s"]), tuple(data["play_widths_m"]))
+            return cls(float(data["rate_hz"]), tuple(data["lags_s"]), tuple(data["play_widths_m"]),
+                       data.get("vector_plays", False))
         except TypeError:
             raise ValueError(f"history: not numbers: {data!r}") from None
 
 
 class TemporalFeatures:
-    """One feature vector per sensor sample (see the module docstring); not thread-safe."""
+    """One feature vector per sensor sample (see the module docstring); not thread-safe.
 
-    def __init__(self, spec: HistorySpec) -> None:
+    Per sample the small vectors (rotation, velocity, displacement, plays) are
+    plain floats, and the history is one gather and one product: numpy's cost is per call, and
+    a sample has a few dozen numbers."""
+
+    def __init__(self, spec: HistorySpec, out: np.ndarray | None = None) -> None:
+        """``out``: the buffer (spec.width,) the vectors are written into (a network's input,
+        say); one of its own by default."""
         self.spec = spec
-        lags = np.array(spec.lag_samples)
-        self._depth = int(lags.max()) + 1
-        self._tap_rows = (np.arange(self._depth)[:, None] - np.concatenate([[0], lags])[None, :]) % self._depth
-        """Ring rows of the newest sample and of the lagged ones, for each position of the newest."""
-        self._window_samples = np.diff(np.concatenate([[0], lags]))[:, None].astype(float)
-        self._means = np.zeros((len(lags), 6))
-        self._plays_at = SAMPLE_WIDTH + 6 * len(lags)
-        self._widths = np.broadcast_to(np.array(spec.play_widths_m), (3, len(spec.play_widths_m)))
-        self._neg_widths = -self._widths
-        self._out = np.zeros(spec.width)
-        self._play_out = self._out[self._plays_at:].reshape(3, len(spec.play_widths_m))
-        self.rotation = np.eye(3)
-        """World ← sensor at the newest sample."""
-        self._step = np.zeros((3, 1))
-        """The tip's displacement since the last sample, sensor frame (Rᵀ Δp)."""
-        self._last_pos = np.zeros(3)
+        lags = spec.lag_samples
+        k = len(lags)
+        self._depth = max(lags) + 1
+        taps = np.array((0,) + lags)
+        rows = (np.arange(self._depth)[:, None] - taps[None, :]) % self._depth
+        self._tap_index = rows[:, :, None] * 6 + np.arange(6)[None, None, :]
+        """For each ring row of the newest sample, the flat indices of the newest and the lagged
+        running sums (k + 1 rows of 6)."""
+        self._tap_index = self._tap_index.reshape(self._depth, -1)
+        # history = M · [sums at the taps (6 (k + 1)), current force (3)]: the window means, less
+        # the current force for the force channels.
+        counts = np.diff(taps).astype(float)
+        m = np.zeros((6 * k, 6 * (k + 1) + 3))
+        for w in range(k):
+            for c in range(6):
+                m[6 * w + c, 6 * w + c] = 1.0 / counts[w]
+                m[6 * w + c, 6 * (w + 1) + c] = -1.0 / counts[w]
+                if c < 3:
+                    m[6 * w + c, 6 * (k + 1) + c] = -1.0
+        self._history_matrix = m
+        self._taps = np.zeros(m.shape[1])
+        self._taps_sums = self._taps[: 6 * (k + 1)]
+        self._plays_at = SAMPLE_WIDTH + 6 * k
+        if out is not None and (out.shape != (spec.width,) or out.dtype != np.float64 or not out.flags.c_contiguous):
+            raise ValueError(f"features: the output buffer must be {spec.width} contiguous float64, got {out.shape} {out.dtype}")
+        self._out = np.zeros(spec.width) if out is None else out
+        self._history_out = self._out[SAMPLE_WIDTH:self._plays_at]
+        self._widths = list(spec.play_widths_m)
+        self._r = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+        """World ← sensor at the newest sample, row by row."""
         self.reset()
 
     def reset(self) -> None:
@@ -116,51 +151,79 @@ class TemporalFeatures:
         self._ring = np.zeros((self._depth, 6))
         """Running sums of force (3) and velocity (3), sensor frame, up to and with each sample:
         a window's mean is the difference of two rows over its length."""
+        self._ring_flat = self._ring.reshape(-1)
         self._head = -1
-        self._plays = np.zeros(self._widths.shape)
+        self._last_pos = (0.0, 0.0, 0.0)
+        self._plays = [[0.0, 0.0, 0.0] for _ in self._widths]
+        """Per width, the play's state along sensor x, y, z [m]."""
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """World ← sensor at the newest sample (a new array)."""
+        return np.array(self._r).reshape(3, 3)
 
     def push(self, raw_n, quat_wxyz, tip_vel_m_s, tip_pos_m) -> np.ndarray:
         """This sample's feature vector (a buffer the next call overwrites)."""
         w, x, y, z = quat_wxyz.tolist() if isinstance(quat_wxyz, np.ndarray) else (float(c) for c in quat_wxyz)
         norm = math.sqrt(w * w + x * x + y * y + z * z)
         w, x, y, z = w / norm, x / norm, y / norm, z / norm
-        rot = self.rotation  # the sign of the quaternion does not matter here
-        rot[0] = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)
-        rot[1] = 2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)
-        rot[2] = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
+        # the rotation matrix of the quaternion (whose sign does not matter here)
+        r00, r01, r02 = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)
+        r10, r11, r12 = 2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)
+        r20, r21, r22 = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
+        self._r = (r00, r01, r02, r10, r11, r12, r20, r21, r22)
+        f0, f1, f2 = raw_n.tolist() if isinstance(raw_n, np.ndarray) else (float(c) for c in raw_n)
+        v0, v1, v2 = tip_vel_m_s.tolist() if isinstance(tip_vel_m_s, np.ndarray) else (float(c) for c in tip_vel_m_s)
+        p0, p1, p2 = tip_pos_m.tolist() if isinstance(tip_pos_m, np.ndarray) else (float(c) for c in tip_pos_m)
+        u0, u1, u2 = r00 * v0 + r10 * v1 + r20 * v2, r01 * v0 + r11 * v1 + r21 * v2, r02 * v0 + r12 * v1 + r22 * v2  # Rᵀ v
+        sample = (f0, f1, f2, u0, u1, u2)
         out, ring = self._out, self._ring
-        out[0:3] = raw_n
-        np.dot(tip_vel_m_s, rot, out=out[3:6])  # Rᵀ v
-        out[6:9] = -rot[2]  # Rᵀ (0, 0, −1): gravity's direction in the sensor frame
-        out[9:12] = tip_pos_m
+        # the sample; Rᵀ (0, 0, −1) is gravity's direction in the sensor frame
+        out[:SAMPLE_WIDTH] = (f0, f1, f2, u0, u1, u2, -r20, -r21, -r22, p0, p1, p2)
         head = self._head
         if head < 0:  # the first sample: a history of it held still
             back = (1.0 - np.arange(self._depth))[:, None]  # the sums j samples before: (1 − j) × it
-            ring[:] = (back * out[0:6])[(-np.arange(self._depth)) % self._depth]  # j back lives in row −j
-            self._head = 0
-            self._last_pos[:] = out[9:12]
+            ring[:] = (back * np.array(sample))[(-np.arange(self._depth)) % self._depth]  # j back lives in row −j
+            head = self._head = 0
+            self._last_pos = (p0, p1, p2)
         else:
-            self._head = (head + 1) % self._depth
-            np.add(ring[head], out[0:6], out=ring[self._head])
-        sums = ring[self._tap_rows[self._head]]
-        means = np.subtract(sums[:-1], sums[1:], out=self._means)
-        means /= self._window_samples
-        means[:, :3] -= out[0:3]
-        out[SAMPLE_WIDTH:self._plays_at] = means.ravel()
-        # The tip's displacement in the sensor frame, into the plays.
-        step = out[9:12] - self._last_pos
-        self._last_pos[:] = out[9:12]
-        np.dot(step, rot, out=self._step[:, 0])
-        plays = self._plays
-        plays += self._step
-        np.minimum(plays, self._widths, out=plays)  # np.clip, at a third of its cost per call
-        np.maximum(plays, self._neg_widths, out=plays)
-        np.divide(plays, self._widths, out=self._play_out)
+            new = self._head = (head + 1) % self._depth
+            s = ring[head].tolist()
+            ring[new] = [a + b for a, b in zip(s, sample)]
+            head = new
+        taps = self._taps
+        np.take(self._ring_flat, self._tap_index[head], out=self._taps_sums)
+        taps[-3:] = (f0, f1, f2)
+        np.dot(self._history_matrix, taps, out=self._history_out)
+        # The tip's displacement since the last sample, in the sensor frame (Rᵀ Δp).
+        q0, q1, q2 = self._last_pos
+        d0, d1, d2 = p0 - q0, p1 - q1, p2 - q2
+        self._last_pos = (p0, p1, p2)
+        s0, s1, s2 = r00 * d0 + r10 * d1 + r20 * d2, r01 * d0 + r11 * d1 + r21 * d2, r02 * d0 + r12 * d1 + r22 * d2
+        xs, ys, zs = [], [], []
+        vector = self.spec.vector_plays
+        for play, width in zip(self._plays, self._widths):
+            a0, a1, a2 = play[0] + s0, play[1] + s1, play[2] + s2
+            if vector:  # one play in the plane across the shaft: its length saturates at the width
+                length = math.sqrt(a0 * a0 + a1 * a1)
+                if length > width:
+                    a0, a1 = a0 * (width / length), a1 * (width / length)
+            else:
+                a0 = width if a0 > width else (-width if a0 < -width else a0)
+                a1 = width if a1 > width else (-width if a1 < -width else a1)
+            a2 = width if a2 > width else (-width if a2 < -width else a2)
+            play[0], play[1], play[2] = a0, a1, a2
+            xs.append(a0 / width)
+            ys.append(a1 / width)
+            zs.append(a2 / width)
+        out[self._plays_at:] = xs + ys + zs  # the plays' layout: (3, widths), scaled to −1 … 1
         return out
 
     def to_world(self, force_sensor_n: np.ndarray) -> np.ndarray:
         """A force the network gave in the newest sample's sensor frame, in the world frame."""
-        return self.rotation @ force_sensor_n
+        g0, g1, g2 = force_sensor_n.tolist()
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = self._r
+        return np.array((r00 * g0 + r01 * g1 + r02 * g2, r10 * g0 + r11 * g1 + r12 * g2, r20 * g0 + r21 * g1 + r22 * g2))
 
 
 def features_of_stream(spec: HistorySpec, raw_n: np.ndarray, quat_wxyz: np.ndarray, tip_vel_m_s: np.ndarray,

@@ -19,7 +19,7 @@ Export format: one ``.npz`` archive (read with ``allow_pickle=False``) holding
 The network is y_n = W{L-1} · relu(… relu(W0 · x_n + b0) …) + b{L-1} (+ S · x_n). ``NumpyTFE`` folds the
 normalisations into the first and the last layer and the biases into the matrices once, at
 load, so that a single-sample prediction is two numpy calls per layer into preallocated
-buffers.
+buffers; a linear path is a block of the last layer's matrix.
 """
 
 from __future__ import annotations
@@ -207,6 +207,23 @@ def load_params(path: str | Path) -> TFEParams:
         raise ValueError(f"{path}: {exc}") from None
 
 
+def _folded(params: TFEParams) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray | None]:
+    """A network's layers with its input and output normalisation folded in (raw units in and
+    out), and its linear path likewise: (weights, biases, skip)."""
+    ws = [np.array(w) for w in params.weights]
+    bs = [np.array(b) for b in params.biases]
+    inv = 1.0 / params.x_std
+    bs[0] = bs[0] - ws[0] @ (params.x_mean * inv)
+    ws[0] = ws[0] * inv[None, :]
+    ws[-1] = ws[-1] * params.y_std[:, None]
+    bs[-1] = bs[-1] * params.y_std + params.y_mean
+    skip = None
+    if params.skip is not None:
+        skip = params.skip * params.y_std[:, None] * inv[None, :]
+        bs[-1] = bs[-1] - skip @ params.x_mean
+    return ws, bs, skip
+
+
 class NumpyTFE:
     """The TFE forward pass in numpy.
 
@@ -217,54 +234,69 @@ class NumpyTFE:
 
     def __init__(self, params: TFEParams) -> None:
         self.params = params
-        ws = [np.array(w, dtype=np.float64) for w in params.weights]
-        bs = [np.array(b, dtype=np.float64) for b in params.biases]
         # Fold x_n = (x − μx)/σx into the first layer, y = y_n σy + μy into the last one.
-        inv = 1.0 / params.x_std
-        bs[0] = bs[0] - ws[0] @ (params.x_mean * inv)
-        ws[0] = ws[0] * inv[None, :]
-        ws[-1] = ws[-1] * params.y_std[:, None]
-        bs[-1] = bs[-1] * params.y_std + params.y_mean
-        self._skip = None
-        if params.skip is not None:  # y += σy S (x − μx)/σx
-            skip = params.skip * params.y_std[:, None] * inv[None, :]
-            bs[-1] = bs[-1] - skip @ params.x_mean
-            self._skip = np.ascontiguousarray(skip)
+        ws, bs, skip = _folded(params)
+        self._skip = None if skip is None else np.ascontiguousarray(skip)
         self._w = [np.ascontiguousarray(w) for w in ws]
         self._b = bs
-        # Augmented matrices [W | b] and buffers [h, 1] for the single-sample path.
-        self._wb = [np.ascontiguousarray(np.hstack([w, b[:, None]])) for w, b in zip(ws, bs)]
-        self._bufs = []
-        self.n_inputs = len(params.x_mean)
-        for width in [self.n_inputs] + [w.shape[0] for w in ws[:-1]]:
+        self.n_inputs = n_in = len(params.x_mean)
+        # The single-sample path: augmented matrices [W | b] on buffers [h, 1]. The inputs live in
+        # the last layer's buffer, [x, 1, h], so that a linear path is a block of its matrix.
+        widths = [w.shape[0] for w in ws[:-1]]
+        last_in = np.zeros(n_in + 1 + (widths[-1] if widths else 0))
+        last_in[n_in] = 1.0
+        self._in_view = last_in[:n_in]
+        bufs = [last_in[:n_in + 1]]
+        for width in widths[:-1]:
             buf = np.zeros(width + 1)
             buf[-1] = 1.0
-            self._bufs.append(buf)
+            bufs.append(buf)
+        if widths:
+            bufs.append(last_in)
         self._out = np.zeros(N_OUTPUTS)
-        self._in_view = self._bufs[0][: self.n_inputs]
+        skip_block = self._skip if self._skip is not None else np.zeros((N_OUTPUTS, n_in))
         # (matrix, input buffer, output view, relu?) per layer
         self._steps = []
-        for i, wb in enumerate(self._wb):
-            last = i == len(self._wb) - 1
-            dest = self._out if last else self._bufs[i + 1][: wb.shape[0]]
-            self._steps.append((wb, self._bufs[i], dest, not last))
+        for i, (w, b) in enumerate(zip(ws, bs)):
+            last = i == len(ws) - 1
+            if last and widths:
+                wb = np.hstack([skip_block, b[:, None], w])
+            elif last:  # no hidden layer: the inputs are the last layer's own
+                wb = np.hstack([w + skip_block, b[:, None]])
+            else:
+                wb = np.hstack([w, b[:, None]])
+            if last:
+                dest = self._out
+            elif i == len(ws) - 2:
+                dest = last_in[n_in + 1:]
+            else:
+                dest = bufs[i + 1][: w.shape[0]]
+            self._steps.append((np.ascontiguousarray(wb), bufs[i] if not (last and widths) else last_in, dest, not last))
 
     @classmethod
     def load(cls, path: str | Path) -> "NumpyTFE":
         return cls(load_params(path))
 
+    @property
+    def input(self) -> np.ndarray:
+        """The single-sample path's input buffer (n_inputs,): a caller may write a sample into
+        it and call ``predict_input``, saving the copy ``predict`` makes."""
+        return self._in_view
+
+    def predict_input(self) -> np.ndarray:
+        """The output (3,) for the sample in ``input`` (a new array)."""
+        dot, maximum = np.dot, np.maximum
+        for wb, src, dest, relu in self._steps:
+            dot(wb, src, out=dest)
+            if relu:
+                maximum(dest, 0.0, out=dest)
+        return self._out.copy()
+
     def predict(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
         if x.shape == (self.n_inputs,):
             self._in_view[:] = x
-            dot, maximum = np.dot, np.maximum
-            for wb, src, dest, relu in self._steps:
-                dot(wb, src, out=dest)
-                if relu:
-                    maximum(dest, 0.0, out=dest)
-            if self._skip is not None:
-                return self._out + dot(self._skip, self._in_view)
-            return self._out.copy()
+            return self.predict_input()
         if x.ndim == 2 and x.shape[1] == self.n_inputs:
             h = x
             last = len(self._w) - 1
@@ -277,3 +309,42 @@ class NumpyTFE:
                 h += x @ self._skip.T
             return h
         raise ValueError(f"TFE input must have shape ({self.n_inputs},) or (n, {self.n_inputs}), got {x.shape}")
+
+
+def ensemble_params(members: list[TFEParams]) -> TFEParams:
+    """One network whose output is the mean of the members' outputs, exactly: their first
+    layers side by side, their hidden layers block-diagonal, their last layers averaged. The
+    members must take the same inputs and have the same number of layers (one hidden at least)."""
+    if not members:
+        raise ValueError("TFE ensemble: no members")
+    first = members[0]
+    for m in members[1:]:
+        if m.history != first.history or len(m.x_mean) != len(first.x_mean):
+            raise ValueError("TFE ensemble: the members take different inputs")
+        if len(m.weights) != len(first.weights):
+            raise ValueError("TFE ensemble: the members have different numbers of layers")
+    if len(first.weights) < 2:
+        raise ValueError("TFE ensemble: the members need a hidden layer")
+    folded = [_folded(m) for m in members]
+    k = float(len(members))
+    weights: list[np.ndarray] = [np.vstack([f[0][0] for f in folded])]
+    biases: list[np.ndarray] = [np.concatenate([f[1][0] for f in folded])]
+    for i in range(1, len(first.weights) - 1):
+        blocks = [f[0][i] for f in folded]
+        rows, cols = sum(b.shape[0] for b in blocks), sum(b.shape[1] for b in blocks)
+        w = np.zeros((rows, cols))
+        r = c = 0
+        for b in blocks:
+            w[r:r + b.shape[0], c:c + b.shape[1]] = b
+            r, c = r + b.shape[0], c + b.shape[1]
+        weights.append(w)
+        biases.append(np.concatenate([f[1][i] for f in folded]))
+    weights.append(np.hstack([f[0][-1] for f in folded]) / k)
+    biases.append(np.mean([f[1][-1] for f in folded], axis=0))
+    skips = [f[2] if f[2] is not None else np.zeros((N_OUTPUTS, len(first.x_mean))) for f in folded]
+    skip = np.mean(skips, axis=0) if any(f[2] is not None for f in folded) else None
+    n_in = len(first.x_mean)
+    config = dict(first.config)
+    config["members"] = len(members)
+    return TFEParams(weights=tuple(weights), biases=tuple(biases), x_mean=np.zeros(n_in), x_std=np.ones(n_in),
+                     y_mean=np.zeros(N_OUTPUTS), y_std=np.ones(N_OUTPUTS), config=config, history=first.history, skip=skip)

@@ -25,9 +25,11 @@ import torch
 from torch import nn
 
 from follower.tfe.features import HistorySpec
-from follower.tfe.inference import INPUT_WIDTHS, N_INPUTS, N_OUTPUTS, TFEParams
+from follower.tfe.inference import INPUT_WIDTHS, N_INPUTS, N_OUTPUTS, TFEParams, ensemble_params
 
 STD_FLOOR = 1e-8
+MEMBER_SEED_STEP = 1_000_003
+"""Member k of an ensemble starts from torch seed ``seed + k × this`` (the split keeps ``seed``)."""
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,12 @@ class TFEConfig:
     linear_skip: bool = False
     """Add a linear path from inputs to outputs, started at the least-squares fit (the
     temporal TFE); the thesis' network has none."""
+    members: int = 1
+    """Networks trained from different starting weights (and batch orders) on the same split,
+    their outputs averaged: one exported network, ``inference.ensemble_params``. Where the
+    training data are thin (a shaft held still, say) the members guess differently; the mean
+    of their guesses errs less than each (a deep ensemble: Lakshminarayanan, Pritzel and
+    Blundell, NeurIPS 2017)."""
     split_block: int = 100
     """Consecutive samples that go to the same split together. A recording is a trajectory:
     with a per-sample random split (1, the thesis' protocol) every test sample sits between
@@ -53,7 +61,7 @@ class TFEConfig:
     experiment, two waypoint segments) make validation and test approach the error on a new path."""
 
     def __post_init__(self) -> None:
-        for name in ("hidden_units", "hidden_layers", "batch_size", "max_epochs", "patience", "split_block"):
+        for name in ("hidden_units", "hidden_layers", "batch_size", "max_epochs", "patience", "members", "split_block"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"TFEConfig.{name} must be a positive integer, got {value!r}")
@@ -100,6 +108,8 @@ class TrainResult:
     epochs_run: int
     best_epoch: int
     wall_time_s: float
+    member_epochs: tuple[int, ...] = ()
+    """Epochs each member ran (``history``, ``epochs_run`` and ``best_epoch`` are the first's)."""
 
 
 def build_mlp(config: TFEConfig, n_inputs: int = N_INPUTS) -> nn.Sequential:
@@ -147,6 +157,17 @@ class SkipMLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layers(x) + self.skip(x)
+
+
+class EnsembleMean(nn.Module):
+    """The mean of several ``TFEModule``s' outputs (raw units in and out)."""
+
+    def __init__(self, members: list[TFEModule]) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(members)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.stack([m(x) for m in self.members]).mean(dim=0)
 
 
 def export_params(model: TFEModule, config: TFEConfig | None = None, history: HistorySpec | None = None) -> TFEParams:
@@ -218,8 +239,8 @@ def train(x: np.ndarray, y: np.ndarray, config: TFEConfig = TFEConfig(),
     """Train the TFE on x (n, 7) = [F_robot, q] → y (n, 3) = F_tip, or, with ``features`` (a
     ``HistorySpec``), on its feature vectors x (n, features.width) (``follower.tfe.features``).
 
-    ``progress(epoch, train_loss, val_loss)`` is called after every epoch (1-based). The same
-    data and seed give the same history and weights."""
+    ``progress(epoch, train_loss, val_loss)`` is called after every epoch (1-based) of every
+    member in turn. The same data and seed give the same history and weights."""
     x, y = _check_data(x, y, features.width if features is not None else None)
     start = time.perf_counter()
     split = split_indices(len(x), config.split, config.seed, config.split_block)
@@ -231,69 +252,85 @@ def train(x: np.ndarray, y: np.ndarray, config: TFEConfig = TFEConfig(),
     x_tr, y_tr = xn[split.train], yn[split.train]
     x_va, y_va = xn[split.val], yn[split.val]
 
+    members = []
     with _TorchState(threads=1):
-        torch.manual_seed(config.seed)
-        gen = torch.Generator().manual_seed(config.seed)
-        mlp = build_mlp(config, x.shape[1])
-        if config.linear_skip:
-            # Start from the least-squares linear map (the last layer at zero), so that the
-            # network begins where a linear model ends and learns what is left.
-            skip = nn.Linear(x.shape[1], N_OUTPUTS, bias=False)
-            a = np.hstack([(x[split.train] - x_mean) / x_std, np.ones((len(split.train), 1))])
-            coef, *_ = np.linalg.lstsq(a, (y[split.train] - y_mean) / y_std, rcond=None)
-            with torch.no_grad():
-                skip.weight.copy_(torch.as_tensor(coef[:-1].T, dtype=torch.float32))
-                out_layer = mlp[-1]
-                out_layer.weight.zero_()
-                out_layer.bias.copy_(torch.as_tensor(coef[-1], dtype=torch.float32))
-            mlp = SkipMLP(mlp, skip)
-        optimiser = torch.optim.Adam(mlp.parameters(), lr=config.learning_rate, foreach=True)
-        loss_fn = nn.MSELoss()
-
-        def evaluate() -> tuple[float, float]:
-            mlp.eval()
-            with torch.no_grad():
-                tr = float(loss_fn(mlp(x_tr), y_tr))
-                va = float(loss_fn(mlp(x_va), y_va))
-            mlp.train()
-            return tr, va
-
-        tr0, va0 = evaluate()
-        train_hist, val_hist = [tr0], [va0]
-        best_val, best_epoch, best_state = va0, 0, copy.deepcopy(mlp.state_dict())
-        n_train = len(x_tr)
-        epoch = 0
-        for epoch in range(1, config.max_epochs + 1):
-            order = torch.randperm(n_train, generator=gen)
-            for i in range(0, n_train, config.batch_size):
-                idx = order[i:i + config.batch_size]
-                optimiser.zero_grad(set_to_none=True)
-                loss = loss_fn(mlp(x_tr[idx]), y_tr[idx])
-                loss.backward()
-                optimiser.step()
-            tr, va = evaluate()
-            train_hist.append(tr)
-            val_hist.append(va)
-            if progress is not None:
-                progress(epoch, tr, va)
-            if va < best_val:
-                best_val, best_epoch, best_state = va, epoch, copy.deepcopy(mlp.state_dict())
-            elif epoch - best_epoch >= config.patience:
-                break
-        mlp.load_state_dict(best_state)
-        mlp.eval()
-
-    model = TFEModule(mlp, x_mean, x_std, y_mean, y_std).eval()
-    history = LossHistory(np.array(train_hist), np.array(val_hist))
+        for k in range(config.members):
+            members.append(_train_member(x, y, x_tr, y_tr, x_va, y_va, split, x_mean, x_std, y_mean, y_std, config,
+                                         config.seed + MEMBER_SEED_STEP * k, progress))
+    modules = [TFEModule(mlp, x_mean, x_std, y_mean, y_std).eval() for mlp, _, _, _ in members]
+    _, history, best_epoch, epochs_run = members[0]
+    if len(modules) == 1:
+        model, params = modules[0], export_params(modules[0], config, features)
+    else:
+        model = EnsembleMean(modules).eval()
+        params = ensemble_params([export_params(m, config, features) for m in modules])
     return TrainResult(
-        params=export_params(model, config, features),
+        params=params,
         model=model,
         history=history,
         split=split,
-        epochs_run=epoch,
+        epochs_run=epochs_run,
         best_epoch=best_epoch,
         wall_time_s=time.perf_counter() - start,
+        member_epochs=tuple(m[3] for m in members),
     )
+
+
+def _train_member(x, y, x_tr, y_tr, x_va, y_va, split: Split, x_mean, x_std, y_mean, y_std, config: TFEConfig,
+                  seed: int, progress: Callable[[int, float, float], None] | None):
+    """One network from ``seed``'s starting weights and batch order: (torch MLP with the best
+    epoch's weights, its loss history, the best epoch, the epochs run)."""
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    mlp = build_mlp(config, x.shape[1])
+    if config.linear_skip:
+        # Start from the least-squares linear map (the last layer at zero), so that the
+        # network begins where a linear model ends and learns what is left.
+        skip = nn.Linear(x.shape[1], N_OUTPUTS, bias=False)
+        a = np.hstack([(x[split.train] - x_mean) / x_std, np.ones((len(split.train), 1))])
+        coef, *_ = np.linalg.lstsq(a, (y[split.train] - y_mean) / y_std, rcond=None)
+        with torch.no_grad():
+            skip.weight.copy_(torch.as_tensor(coef[:-1].T, dtype=torch.float32))
+            out_layer = mlp[-1]
+            out_layer.weight.zero_()
+            out_layer.bias.copy_(torch.as_tensor(coef[-1], dtype=torch.float32))
+        mlp = SkipMLP(mlp, skip)
+    optimiser = torch.optim.Adam(mlp.parameters(), lr=config.learning_rate, foreach=True)
+    loss_fn = nn.MSELoss()
+
+    def evaluate() -> tuple[float, float]:
+        mlp.eval()
+        with torch.no_grad():
+            tr = float(loss_fn(mlp(x_tr), y_tr))
+            va = float(loss_fn(mlp(x_va), y_va))
+        mlp.train()
+        return tr, va
+
+    tr0, va0 = evaluate()
+    train_hist, val_hist = [tr0], [va0]
+    best_val, best_epoch, best_state = va0, 0, copy.deepcopy(mlp.state_dict())
+    n_train = len(x_tr)
+    epoch = 0
+    for epoch in range(1, config.max_epochs + 1):
+        order = torch.randperm(n_train, generator=gen)
+        for i in range(0, n_train, config.batch_size):
+            idx = order[i:i + config.batch_size]
+            optimiser.zero_grad(set_to_none=True)
+            loss = loss_fn(mlp(x_tr[idx]), y_tr[idx])
+            loss.backward()
+            optimiser.step()
+        tr, va = evaluate()
+        train_hist.append(tr)
+        val_hist.append(va)
+        if progress is not None:
+            progress(epoch, tr, va)
+        if va < best_val:
+            best_val, best_epoch, best_state = va, epoch, copy.deepcopy(mlp.state_dict())
+        elif epoch - best_epoch >= config.patience:
+            break
+    mlp.load_state_dict(best_state)
+    mlp.eval()
+    return mlp, LossHistory(np.array(train_hist), np.array(val_hist)), best_epoch, epoch
 
 
 def torch_predict(model: TFEModule, x: np.ndarray) -> np.ndarray:
