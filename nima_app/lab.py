@@ -46,8 +46,9 @@ class LabConfig:
     """The follower's publication: every model (``fixed``) or perceptible changes (``change``)."""
     extractor: str = "nominal"
     """Tip force from the sensor: ``nominal`` (offset, weight and friction removed with nominal
-    parameters), ``tfe`` (the network in ``tfe_model``) or ``true`` (the world's noise-free tip
-    force, to measure what extraction costs)."""
+    parameters), ``tfe`` (the network in ``tfe_model``), ``true`` (the world's noise-free tip
+    force, to measure what extraction costs) or ``true+noise`` (that force plus the sensor's
+    white noise: what the best extractor for this sensor would give)."""
     tfe_model: str | None = None
     zeroing: ZeroingConfig = field(default_factory=ZeroingConfig)
     """The sensor's offset re-estimated while the tool is free (not for ``true``)."""
@@ -93,12 +94,17 @@ def follower_config(config: LabConfig) -> FollowerConfig:
 
 
 class _TrueTipForce:
-    """An oracle extractor for the lab: the world's noise-free tip force."""
+    """An oracle extractor for the lab: the world's noise-free tip force, or with ``noise_n``
+    the tip force plus white noise of that SD per axis — the sensor's own noise, the best any
+    extractor could do with this sensor — drawn from a stream of its own (the world's draws are
+    the same as without it)."""
 
     tared = True
 
-    def __init__(self, world: SurgicalWorld) -> None:
+    def __init__(self, world: SurgicalWorld, noise_n: float = 0.0, seed: int = 0) -> None:
         self.world = world
+        self.noise_n = noise_n
+        self._rng = np.random.default_rng([seed, 16])
 
     def add_tare_sample(self, raw_n, quat_wxyz) -> None:
         pass
@@ -107,12 +113,16 @@ class _TrueTipForce:
         pass
 
     def extract(self, raw_n, quat_wxyz, tip_vel_m_s, tip_pos_m=None):
+        if self.noise_n > 0.0:
+            return self.world.tip_force_n + self._rng.normal(0.0, self.noise_n, 3)
         return self.world.tip_force_n.copy()
 
 
 def _extractor(config: LabConfig, world: SurgicalWorld):
     if config.extractor == "true":
         return _TrueTipForce(world)
+    if config.extractor == "true+noise":
+        return _TrueTipForce(world, config.world.noise_n, config.seed)
     if config.extractor == "nominal":
         extractor = NominalCompensation(config.world.tool_mass_kg, config.world.trocar)
     elif config.extractor == "tfe":
@@ -122,7 +132,7 @@ def _extractor(config: LabConfig, world: SurgicalWorld):
 
         extractor = load_extractor(config.tfe_model)
     else:
-        raise ValueError(f"extractor must be nominal, tfe or true, got {config.extractor!r}")
+        raise ValueError(f"extractor must be nominal, tfe, true or true+noise, got {config.extractor!r}")
     return with_zeroing(extractor, config.zeroing, 1.0 / world.rate_hz)
 
 

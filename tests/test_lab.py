@@ -181,3 +181,16 @@ def test_lossy_link_loses_messages_and_stays_bounded() -> None:
     contact = SCENARIO.phase_index(run.leader_t_s) == 1
     assert np.max(_magnitude(run)[contact]) > 0.5
     assert summarize_run(run, SCENARIO, 0.0)["stable"]
+
+
+def test_the_noisy_oracle_is_the_true_force_plus_the_sensors_noise() -> None:
+    """``true+noise`` adds white noise of the sensor's SD to the world's noise-free tip force."""
+    short = PegTransfer(rest_s=0.1, free_end_s=0.3, carry_start_s=0.5, carry_end_s=0.6, release_s=0.8, end_s=1.0,
+                        grasp_s=0.4, ungrasp_s=0.7, settle_s=0.15)
+    noisy = run_lab(LabConfig(method="nima", extractor="true+noise"), short)
+    error = noisy.measured_n - noisy.true_n
+    noise_n = LabConfig().world.noise_n
+    assert np.all(np.abs(error.mean(axis=0)) < 0.1 * noise_n)
+    np.testing.assert_allclose(error.std(axis=0), noise_n, rtol=0.1)
+    with pytest.raises(ValueError, match="true\\+noise"):
+        run_lab(LabConfig(extractor="oracle"), short)
