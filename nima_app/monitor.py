@@ -94,6 +94,8 @@ def run_monitor(session, config: MonitorConfig, stop: threading.Event | None = N
     motion = model = measured = None
     last_counts = dict.fromkeys(names, 0)
     logged = 0
+    first_sample_s = None
+    """When the first sample arrived (time.monotonic(), shared by the host's processes)."""
     laws = protocol.LawBook()
     rec.log("scene/tissue", rr.Boxes3D(centers=[[0.0, 0.0, -0.01]], half_sizes=[[0.06, 0.06, 0.01]], colors=[[200, 120, 120]]), static=True)
     rec.log("scene/trocar", rr.Points3D([RCM_M], radii=0.004, colors=[[80, 80, 80]]), static=True)
@@ -108,6 +110,8 @@ def run_monitor(session, config: MonitorConfig, stop: threading.Event | None = N
                     newest = sample.payload.to_bytes()
                     gaps[name].observe(newest)  # every sample counted; only the newest logged
                     received[name] += 1
+                    if first_sample_s is None:
+                        first_sample_s = time.monotonic()
                     if name == "impedance":  # every model read: a later one may name this one's law
                         try:
                             completed = laws.complete(protocol.decode(newest, protocol.ImpedanceMsg))
@@ -159,4 +163,4 @@ def run_monitor(session, config: MonitorConfig, stop: threading.Event | None = N
             s.undeclare()
         rec.flush()
     return {"logged": logged, "received": {key_of[n]: received[n] for n in names},
-            "seq": {key_of[n]: g.summary() for n, g in gaps.items()}}
+            "seq": {key_of[n]: g.summary() for n, g in gaps.items()}, "first_sample_monotonic_s": first_sample_s}

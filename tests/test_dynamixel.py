@@ -260,15 +260,21 @@ def test_read_reports_joint_state_in_si_units(bus):
         roll.set("Goal Position", 3072)
         roll.set("Present Position", 3072)
         roll.set("Present Current", -100)
+        start_rad = -(pitch.get("Present Position") - 2000) * ct.RAD_PER_TICK  # direction -1, zero at 2000
+        set_at = time.monotonic()
         pitch.set("Goal Position", 3000)  # far away: moving at the profile velocity
         state = instrument.read()
+        read_by = time.monotonic()
     assert state.position_rad[0] == pytest.approx(math.pi / 2)
     assert state.current_a[0] == pytest.approx(-0.269)
     assert not state.moving[0] and state.velocity_rad_s[0] == 0.0
     assert state.moving[1]
     profile_units = round(cfg.profile_velocity_rad_s / ct.VELOCITY_UNIT_RAD_S)
     assert state.velocity_rad_s[1] == pytest.approx(-profile_units * 0.229 * 2 * math.pi / 60)
-    assert -0.1 < state.position_rad[1] <= 0.0  # just started toward 3000, direction -1
+    # Just started toward 3000, direction -1: at most as far as the profile velocity goes between
+    # the goal and the read (however slowly the host ran), and half a tick of rounding.
+    travelled_max_rad = profile_units * ct.VELOCITY_UNIT_RAD_S * (read_by - set_at) + 0.5 * ct.RAD_PER_TICK
+    assert start_rad - travelled_max_rad <= state.position_rad[1] <= start_rad + 0.5 * ct.RAD_PER_TICK <= 0.0
     assert state.fresh.all() and not state.hardware_error.any()
 
 
