@@ -208,6 +208,10 @@ def _mae_text(stats: dict, width: int) -> str:
     return f"{stats['mae_n']:{width}.3f}" if stats["mae_n"] is not None else f"{'-':>{width}s}"
 
 
+ORACLES = ("true", "true+noise")
+"""Extractors that read the world's tip force: nothing to zero."""
+
+
 def format_table(report: dict) -> str:
     extractor = report.get("extractor", "nominal")
     if extractor == "tfe":
@@ -215,7 +219,7 @@ def format_table(report: dict) -> str:
     lines = [f"scenario {report['scenario']}, seed {report['seed']}; MAE of |rendered − reference| [N] per phase "
              f"(sensor noise floor {report['noise_floor_mae_n']:.3f} N)",
              f"tip force: {extractor}; trocar: {report.get('trocar', 'seal')}; zeroing "
-             f"{'on' if report.get('zeroing', True) else 'off'}",
+             f"{'— (an oracle)' if extractor in ORACLES else 'on' if report.get('zeroing', True) else 'off'}",
              "reference: the force measured for the same motion; released: zero, the right force for a handle let go; "
              "all: every sample against its phase's",
              "contact*: against the noise-free force; after 1st: contact without the round trip after the first touch, "
