@@ -1,4 +1,5 @@
-"""Argument types for the ``nima`` command line: numbers in a range and lists of orders.
+"""Argument types for the ``nima`` command line: numbers in a range, lists of orders and of
+positive numbers.
 
 Each raises ``argparse.ArgumentTypeError`` with the value as given, so argparse names the flag.
 """
@@ -64,3 +65,11 @@ def fraction(text: str) -> float:
     if value >= 1.0:
         raise argparse.ArgumentTypeError(f"must be below 1, got {text!r}")
     return value
+
+
+def positive_list(text: str) -> tuple[float, ...]:
+    """'2.5,5,10' → distinct positive numbers, in the order given."""
+    values = tuple(positive(part.strip()) for part in text.split(",") if part.strip())
+    if not values or len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"must be distinct numbers > 0, like 2.5,10,40, got {text!r}")
+    return values

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nima_app.arg_types import fraction, non_negative, positive, positive_int
+from nima_app.arg_types import fraction, non_negative, positive, positive_int, positive_list
 from nima_app.offline_cli import add_method_options, offline_config, run_with_progress, summarize
 from nima_app.round_trip_flags import retire, retire_one_way, retire_renamed
 
@@ -348,6 +348,12 @@ def cmd_calibrate_gravity(args: argparse.Namespace) -> int:
     return 0
 
 
+def _play_widths_um() -> str:
+    from follower.tfe.features import HistorySpec
+
+    return ",".join(f"{v * 1e6:g}" for v in HistorySpec.play_widths_m)
+
+
 def cmd_train_tfe(args: argparse.Namespace) -> int:
     try:
         import torch  # noqa: F401
@@ -356,7 +362,9 @@ def cmd_train_tfe(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     from nima_app.train_tfe import run_train_tfe
 
-    return run_train_tfe(args.out, args.json, args.data, args.quick, args.seed, args.with_velocity, args.split_block, args.rate_hz)
+    widths_m = tuple(v * 1e-6 for v in args.play_widths_um) if args.play_widths_um else None
+    return run_train_tfe(args.out, args.json, args.data, args.quick, args.seed, args.with_velocity, args.split_block,
+                         args.rate_hz, widths_m)
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
@@ -585,6 +593,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="consecutive samples kept in the same split (default 100); the thesis' per-sample random split "
                         "is reported beside it, whose test samples lie between training samples of the same path and "
                         "so overstate accuracy")
+    p.add_argument("--play-widths-um", type=positive_list, metavar="LIST",
+                   help="the temporal TFE's play operators on the tip's displacement, their widths [µm] (default "
+                        f"{_play_widths_um()}); on an arm, keep the smallest above the noise of its tip position")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_train_tfe)
 

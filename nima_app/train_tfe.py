@@ -79,7 +79,8 @@ def _subset(data: _Inputs, rows: np.ndarray) -> _Inputs:
 
 
 def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None = None, quick: bool = False,
-                  seed: int = 0, with_velocity: bool = False, split_block: int = 100, rate_hz: float = 2000.0) -> int:
+                  seed: int = 0, with_velocity: bool = False, split_block: int = 100, rate_hz: float = 2000.0,
+                  play_widths_m: tuple[float, ...] | None = None) -> int:
     from tqdm import tqdm
 
     from follower.tfe.baseline import PhysicsBaseline
@@ -106,7 +107,8 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     has_velocity = bool(np.all(np.isfinite(dataset.tip_vel_m_s)))
     if with_velocity and not has_velocity:
         return fail("--with-velocity needs the vx_m_s,vy_m_s,vz_m_s columns")
-    spec = HistorySpec(rate_hz=dataset.stream.rate_hz) if dataset.stream is not None else None
+    widths = {} if play_widths_m is None else {"play_widths_m": tuple(play_widths_m)}
+    spec = HistorySpec(rate_hz=dataset.stream.rate_hz, **widths) if dataset.stream is not None else None
     if spec is None:
         print("nima train-tfe: the data has no tip position (px_m,py_m,pz_m): the temporal TFE is not trained", file=sys.stderr)
 

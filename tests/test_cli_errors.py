@@ -231,3 +231,12 @@ def test_every_install_hint_has_the_readme_form() -> None:
             continue
         assert "pip install -e ." in line or "pip install -e '.[" in line, line
 
+
+
+@pytest.mark.parametrize("widths, message", [("5,5", "must be distinct numbers > 0"), ("0,10", "must be > 0, got '0'"),
+                                             ("5,x", "not a number: 'x'")])
+def test_bad_play_widths_are_refused_before_training(tmp_path: Path, widths: str, message: str) -> None:
+    proc = run_nima("train-tfe", "--out", str(tmp_path / "m.npz"), "--play-widths-um", widths, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert f"nima train-tfe: error: argument --play-widths-um: {message}" in proc.stderr
+    assert not os.listdir(tmp_path)

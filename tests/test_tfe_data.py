@@ -73,8 +73,8 @@ def test_csv_round_trip_and_errors(data, tmp_path) -> None:
 def test_train_tfe_quick_end_to_end(tmp_path) -> None:
     pytest.importorskip("torch")
     model, report = tmp_path / "tfe.npz", tmp_path / "tfe.json"
-    proc = subprocess.run([sys.executable, "-m", "nima_app.cli", "train-tfe", "--quick", "--out", str(model), "--json", str(report)],
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run([sys.executable, "-m", "nima_app.cli", "train-tfe", "--quick", "--out", str(model), "--json", str(report),
+                           "--play-widths-um", "5,10,20,40,160,640"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     r = json.loads(report.read_text())
     assert r["samples"] == 5000 and r["model"] == "temporal" and r["split_block"] == 100
@@ -99,6 +99,7 @@ def test_train_tfe_quick_end_to_end(tmp_path) -> None:
     from follower.tfe.extractor import PhysicsExtractor, TFEExtractor, load_extractor
 
     assert load_extractor(model).temporal
+    assert load_extractor(model).features.spec.play_widths_m == pytest.approx((5e-6, 1e-5, 2e-5, 4e-5, 1.6e-4, 6.4e-4))
     assert isinstance(load_extractor(model.with_suffix(".thesis.npz")), TFEExtractor)
     assert not load_extractor(model.with_suffix(".thesis.npz")).temporal
     physics_extractor = load_extractor(model.with_suffix(".physics.npz"))

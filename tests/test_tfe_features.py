@@ -91,7 +91,7 @@ def test_plays_remember_the_last_reversal_through_a_rest() -> None:
         z -= 0.5e-6
         f = feats.push(np.zeros(3), q, np.array([0.0, 0.0, -0.001]), np.array([0.0, 0.0, z]))
     back = f[plays].reshape(3, n)[2]
-    np.testing.assert_allclose(back, (np.minimum(100e-6, widths) - 5e-6) / widths, rtol=1e-6)
+    np.testing.assert_allclose(back, (np.minimum(100e-6, widths) - 5e-6) / widths, rtol=1e-6, atol=1e-9)
     assert np.all(np.abs(f[plays]) <= 1.0 + 1e-12)
 
 
@@ -132,7 +132,7 @@ def test_a_vector_play_remembers_which_way_the_shaft_was_pushed_across() -> None
 
 def test_history_spec_validates_and_round_trips() -> None:
     assert HistorySpec.from_dict(SPEC.to_dict()) == SPEC
-    assert SPEC.width == SAMPLE_WIDTH + 6 * 5 + 3 * 4
+    assert SPEC.width == SAMPLE_WIDTH + 6 * 5 + 3 * 7 == 63
     # a file written before vector plays: scalar plays
     before = HistorySpec.from_dict({"rate_hz": 2000.0, "lags_s": [0.0025, 0.005], "play_widths_m": [1e-5]})
     assert before == HistorySpec(2000.0, (0.0025, 0.005), (1e-5,), vector_plays=False)

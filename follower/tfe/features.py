@@ -22,10 +22,10 @@ sensor's frame (z along the shaft, where the seal's friction acts):
   scalar. Across it (sensor x, y) it is, with ``vector_plays``, one isotropic vector play per
   width: the displacement vector since the motion last turned back, its length saturated at the
   width (a vector play operator, as in Bergqvist, "Magnetic vector hysteresis model with dry
-  friction-like pinning", Physica B 233 (1997) 342–347). The seal is a
-  ring around the shaft, so a shaft that moved diagonally and stopped is held diagonally; two
-  scalar plays along x and y both saturate and say 45° whatever the direction was. Without
-  ``vector_plays`` (files written before it) x and y have a scalar play each.
+  friction-like pinning", Physica B 233 (1997) 342–347). The seal is a ring around the shaft,
+  so a shaft that moved diagonally and stopped is held diagonally; two scalar plays along x and
+  y both saturate and say 45° whatever the direction was. Without ``vector_plays`` (files
+  written before it) x and y have a scalar play each.
 
 The network gives the tip force in the sensor frame too; ``TemporalFeatures.to_world`` turns it
 into the world frame with the sample's rotation. In that frame the load is nearly linear in the
@@ -56,7 +56,11 @@ class HistorySpec:
     rate_hz: float = 2000.0
     """The sensor's rate: ``push`` is called once per sample at this rate."""
     lags_s: tuple[float, ...] = (0.0025, 0.005, 0.01, 0.02, 0.04)
-    play_widths_m: tuple[float, ...] = (1e-5, 4e-5, 1.6e-4, 6.4e-4)
+    play_widths_m: tuple[float, ...] = (2.5e-6, 5e-6, 1e-5, 2e-5, 4e-5, 1.6e-4, 6.4e-4)
+    """Octaves around a seal's presliding deflection, friction over bristle stiffness: across the
+    shaft 0.15–0.3 N / 2·10⁴ N/m = 7.5–15 µm, along it 25–45 µm (``follower.trocar``), up to the
+    sliding scale. The simulated arm's tip position is exact; on an arm, the smallest width
+    should lie above the noise of its tip position (``nima train-tfe --play-widths-um``)."""
     vector_plays: bool = True
     """Across the shaft, one isotropic vector play per width instead of a scalar play per axis."""
 
@@ -106,9 +110,9 @@ class HistorySpec:
 class TemporalFeatures:
     """One feature vector per sensor sample (see the module docstring); not thread-safe.
 
-    Per sample the small vectors (rotation, velocity, displacement, plays) are
-    plain floats, and the history is one gather and one product: numpy's cost is per call, and
-    a sample has a few dozen numbers."""
+    Per sample the small vectors (rotation, velocity, displacement, plays) are plain floats, and
+    the history is one gather and one product: numpy's cost is per call, and a sample has a few
+    dozen numbers."""
 
     def __init__(self, spec: HistorySpec, out: np.ndarray | None = None) -> None:
         """``out``: the buffer (spec.width,) the vectors are written into (a network's input,
@@ -119,10 +123,9 @@ class TemporalFeatures:
         self._depth = max(lags) + 1
         taps = np.array((0,) + lags)
         rows = (np.arange(self._depth)[:, None] - taps[None, :]) % self._depth
-        self._tap_index = rows[:, :, None] * 6 + np.arange(6)[None, None, :]
+        self._tap_index = (rows[:, :, None] * 6 + np.arange(6)[None, None, :]).reshape(self._depth, -1)
         """For each ring row of the newest sample, the flat indices of the newest and the lagged
         running sums (k + 1 rows of 6)."""
-        self._tap_index = self._tap_index.reshape(self._depth, -1)
         # history = M · [sums at the taps (6 (k + 1)), current force (3)]: the window means, less
         # the current force for the force channels.
         counts = np.diff(taps).astype(float)
