@@ -232,7 +232,6 @@ def test_every_install_hint_has_the_readme_form() -> None:
         assert "pip install -e ." in line or "pip install -e '.[" in line, line
 
 
-
 @pytest.mark.parametrize("widths, message", [("5,5", "must be distinct numbers > 0"), ("0,10", "must be > 0, got '0'"),
                                              ("5,x", "not a number: 'x'")])
 def test_bad_play_widths_are_refused_before_training(tmp_path: Path, widths: str, message: str) -> None:

@@ -57,9 +57,9 @@ class HistorySpec:
     """The sensor's rate: ``push`` is called once per sample at this rate."""
     lags_s: tuple[float, ...] = (0.0025, 0.005, 0.01, 0.02, 0.04)
     play_widths_m: tuple[float, ...] = (2.5e-6, 5e-6, 1e-5, 2e-5, 4e-5, 1.6e-4, 6.4e-4)
-    """Octaves around a seal's presliding deflection, friction over bristle stiffness: across the
-    shaft 0.15–0.3 N / 2·10⁴ N/m = 7.5–15 µm, along it 25–45 µm (``follower.trocar``), up to the
-    sliding scale. The simulated arm's tip position is exact; on an arm, the smallest width
+    """Octaves from below a seal's presliding deflection (friction over bristle stiffness: across
+    the shaft 0.15–0.3 N / 2·10⁴ N/m = 7.5–15 µm, along it 25–45 µm; ``follower.trocar``), then
+    two wider ones on the scale of the motions. The simulated arm's tip position is exact; on an arm, the smallest width
     should lie above the noise of its tip position (``nima train-tfe --play-widths-um``)."""
     vector_plays: bool = True
     """Across the shaft, one isotropic vector play per width instead of a scalar play per axis."""
