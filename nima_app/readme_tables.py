@@ -10,11 +10,17 @@ A block of README.md such as
 
 holds the standard output of the ``nima`` command named in its opening marker. The commands are
 deterministic (simulations with a fixed seed), so the same command prints the same text and a
-block that differs is stale.
+block that differs is stale. The same text on the same machine, that is: numpy's BLAS picks its
+kernels by processor, and a least-squares fit that differs in its last bits moves a quantity that
+feeds back on itself in its fourth digit (a released handle running away for 0.5 s travels
+306.6 mm with OpenBLAS's kernels for an AMD EPYC, 306.9 mm on the same processor with
+``OPENBLAS_CORETYPE=Haswell``). So a block is current when its words are the same and each
+number agrees with the fresh one to within one unit of its last printed digit or ``RELATIVE`` of
+its value (``agrees``).
 
 ``python -m nima_app.readme_tables --write`` runs every quoted command in this process
 (``nima_app.cli.main``, in a scratch folder, so that the files a command writes go nowhere) and
-rewrites the blocks; ``--check`` runs them and exits 1 with a diff when a block differs
+rewrites the blocks; ``--check`` runs them and exits 1 with a diff when a block does not agree
 (``tests/test_readme_tables.py``). ``--readme PATH`` names another file.
 """
 
@@ -33,6 +39,23 @@ from pathlib import Path
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 BLOCK = re.compile(r"(?P<open><!-- generated: (?P<command>[^\n]*?) -->\n)(?P<body>.*?)(?P<close><!-- end generated -->)", re.S)
+
+
+NUMBER = re.compile(r"(-?\d+(?:\.\d+)?)")
+RELATIVE = 0.005
+"""How far a quoted number may be from the fresh one beyond its last digit (see the docstring)."""
+
+
+def agrees(quoted: str, fresh: str, relative: float = RELATIVE) -> bool:
+    """The same words, and each number within one unit of its last printed digit or ``relative``."""
+    a, b = NUMBER.split(quoted), NUMBER.split(fresh)
+    if len(a) != len(b) or a[0::2] != b[0::2]:
+        return False
+    for x, y in zip(a[1::2], b[1::2]):
+        unit = 10.0 ** -len(x.partition(".")[2])
+        if abs(float(x) - float(y)) > max(unit, relative * abs(float(x))) + 1e-12:
+            return False
+    return True
 
 
 class ReadmeError(ValueError):
@@ -100,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             args.readme.write_text(fresh, encoding="utf-8")
         print(f"{args.readme}: {len(commands(text))} generated blocks {'rewritten' if fresh != text else 'already current'}")
         return 0
-    if fresh == text:
+    if agrees(text, fresh):
         return 0
     sys.stdout.writelines(difflib.unified_diff(text.splitlines(keepends=True), fresh.splitlines(keepends=True),
                                                f"{args.readme} (as written)", f"{args.readme} (as the commands print)"))

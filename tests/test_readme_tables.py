@@ -1,8 +1,9 @@
 """The README's quoted outputs are what the commands they quote print (``nima_app/readme_tables.py``).
 
 The drift test runs every quoted command (``nima eval`` and ``nima compare`` with seed 0, about a
-minute on two cores) and fails on any difference; ``python -m nima_app.readme_tables --write``
-brings the README up to date.
+minute on two cores) and fails on any difference in words or beyond the last digit that a
+processor's floating point can move (``readme_tables.agrees``); ``python -m
+nima_app.readme_tables --write`` brings the README up to date.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ def test_the_readme_blocks_are_what_their_commands_print() -> None:
     assert text.count("<!-- generated:") == len(quoted) == text.count("<!-- end generated -->"), "a marker is unpaired"
     assert any(c.startswith("nima eval") for c in quoted) and any(c.startswith("nima compare") for c in quoted)
     fresh = regenerate(text)
-    if fresh != text:
+    if not readme_tables.agrees(text, fresh):
         diff = "".join(difflib.unified_diff(text.splitlines(keepends=True), fresh.splitlines(keepends=True),
                                             "README.md", "as the commands print", n=1))
         pytest.fail(f"README.md quotes stale output; run: python -m nima_app.readme_tables --write\n{diff}")
@@ -60,3 +61,15 @@ def test_a_readme_without_blocks_is_an_error(tmp_path, capsys) -> None:
     readme.write_text("no blocks\n")
     assert readme_tables.main(["--check", "--readme", str(readme)]) == 2
     assert capsys.readouterr().err.strip() == f"readme_tables: error: {readme}: no generated blocks"
+
+
+def test_a_number_may_differ_in_its_last_digits_and_nothing_else_may() -> None:
+    line = "increment / velocity      3.68      306.9      ≥ 500"
+    assert readme_tables.agrees(line, "increment / velocity      3.68      306.6      ≥ 500")  # 0.1 %
+    assert readme_tables.agrees(line, "increment / velocity      3.69      306.9      ≥ 500")  # one unit
+    assert not readme_tables.agrees(line, "increment / velocity      3.70      306.9      ≥ 500")
+    assert not readme_tables.agrees(line, "increment / velocity      3.68      299.0      ≥ 500")  # 2.6 %
+    assert not readme_tables.agrees(line, "increment / presence      3.68      306.9      ≥ 500")
+    assert not readme_tables.agrees(line, "increment / velocity      3.68      306.9      ≥ 500 mm")
+    assert not readme_tables.agrees("stable yes", "stable NO")
+    assert readme_tables.agrees("0.000 N", "-0.000 N")

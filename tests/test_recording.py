@@ -49,14 +49,21 @@ class SlowFile:
         self.fail_after = fail_after
         self.writes = 0
         self.in_write = threading.Event()
+        self.stalled = None
+        """The number of the write stuck in the disk now, if one is."""
+        self.writes_by_thread: dict[int, int] = {}
 
     def write(self, data) -> int:
         self.writes += 1
+        me = threading.get_ident()
+        self.writes_by_thread[me] = self.writes_by_thread.get(me, 0) + 1
         if self.fail_after is not None and self.writes > self.fail_after:
             raise OSError(28, "No space left on device")
         if self.writes > 1:  # the header, written in the constructor, goes through at once
             self.in_write.set()
+            self.stalled = self.writes
             time.sleep(self.delay_s)
+            self.stalled = None
         return self._file.write(data)
 
     def flush(self) -> None:
@@ -167,24 +174,32 @@ def test_the_loop_never_waits_for_a_slow_disk(tmp_path, file_type) -> None:
     slow = file_type(tmp_path / "slow.nrec", delay_s=0.15)
     payload = _motion(1)
     calls_s = []
+    ticks_in_a_stall, stalls_ticked_through = 0, set()
+    loop = threading.get_ident()
     with SessionRecorder(slow, "leader", "left") as rec:
+        loop_writes = slow.writes_by_thread.get(loop, 0)  # the header's
         deadline = time.monotonic() + 0.6
         while time.monotonic() < deadline:  # a 1 kHz loop recording four streams per tick
             t = time.monotonic()
+            stalled = slow.stalled
             start = time.perf_counter()
             rec.sent(t, KEY_MOTION, payload)
             rec.received(t, KEY_FORCE, payload)
             rec.rendered(t, np.array([0.1, 0.2, 0.3]))
             rec.measured(t, "handle_pos_m", np.array([0.0, 0.0, 0.1]))
             calls_s.append((time.perf_counter() - start) / 4)
+            if stalled is not None and slow.stalled == stalled:  # a whole tick inside one stuck write
+                ticks_in_a_stall += 1
+                stalls_ticked_through.add(stalled)
             time.sleep(0.001)
         assert slow.in_write.is_set() and slow.writes >= 3  # the writer really was stuck in write()
+        # The loop never wrote itself, and went on ticking while the writer was stuck: a loop that
+        # waited for the disk would leave each tick only after the write had ended.
+        assert slow.writes_by_thread.get(loop, 0) == loop_writes
+        assert ticks_in_a_stall > 0 and stalls_ticked_through
     calls_us = np.array(calls_s) * 1e6
-    # Generous bounds for a shared 2-core machine; a call is a deque append (about 1 µs), and a
-    # single 150 ms write would show here as 150000 µs if the caller waited for it.
-    assert np.median(calls_us) < 20, np.median(calls_us)
-    assert np.percentile(calls_us, 99) < 200, np.percentile(calls_us, 99)
-    assert calls_us.max() < 50_000, calls_us.max()
+    print(f"{file_type.__name__}: {len(calls_s)} ticks, {ticks_in_a_stall} of them inside {len(stalls_ticked_through)} stuck "
+          f"writes; a call's median {np.median(calls_us):.1f} µs, p99 {np.percentile(calls_us, 99):.1f} µs")
     session = read_session(tmp_path / "slow.nrec")
     assert session.footer["dropped"] == 0 and len(session.sent[KEY_MOTION].t_s) == len(calls_s)
 
