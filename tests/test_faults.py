@@ -21,8 +21,10 @@ ESTOP_AT_S = 3.8  # scenario time: pressing on the first pad; then once a force 
 
 def test_estop_stops_the_arm_and_zeroes_the_force(tmp_path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    follower = spawn("follower", *MEMORYLESS_TROCAR, "--listen", endpoint, "--duration-s", "8", "--stats", str(tmp_path / "f.json"))
-    leader = spawn("leader", "--connect", endpoint, "--duration-s", "6", "--stats", str(tmp_path / "l.json"),
+    # The services outlast the stop by seconds: the force may come late on a busy host, and
+    # `nima estop` is a new process that starts python and a zenoh session before it sends.
+    follower = spawn("follower", *MEMORYLESS_TROCAR, "--listen", endpoint, "--duration-s", "14", "--stats", str(tmp_path / "f.json"))
+    leader = spawn("leader", "--connect", endpoint, "--duration-s", "12", "--stats", str(tmp_path / "l.json"),
                    "--session-record", str(tmp_path / "l.rec"))
     try:
         line = leader.stdout.readline()

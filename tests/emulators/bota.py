@@ -180,7 +180,9 @@ class BotaEmulator:
 
     def _step(self, master: int) -> None:
         now = time.monotonic()
-        select.select([master], [], [], 0.001)  # wait for commands, briefly
+        wait_s = min(0.001, max(self._next_frame_at - now, 0.0)) if self._streaming else 0.001
+        select.select([master], [], [], wait_s)  # wait for commands, briefly: not past the next frame
+        now = time.monotonic()
         try:
             data = os.read(master, 4096)
         except BlockingIOError:
@@ -201,12 +203,12 @@ class BotaEmulator:
             self._streaming = True
             self._next_frame_at = now
         self._handle_commands(master)
-        if self._streaming and now >= self._next_frame_at:
+        period_s = self.period_us / 1e6
+        if self._streaming and now - self._next_frame_at > 5 * period_s:  # stalled (a busy test machine): no burst
+            self._next_frame_at = now
+        while self._streaming and now >= self._next_frame_at:  # the frames due, a late one at once after the other
             self._send_frame(master)
-            period_s = self.period_us / 1e6
             self._next_frame_at += period_s
-            if now - self._next_frame_at > 5 * period_s:  # stalled (a busy test machine): no burst
-                self._next_frame_at = now + period_s
 
     def _power_on(self, now: float) -> None:
         self._port_open = True
