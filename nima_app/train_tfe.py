@@ -107,8 +107,8 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     has_velocity = bool(np.all(np.isfinite(dataset.tip_vel_m_s)))
     if with_velocity and not has_velocity:
         return fail("--with-velocity needs the vx_m_s,vy_m_s,vz_m_s columns")
-    widths = {} if play_widths_m is None else {"play_widths_m": tuple(play_widths_m)}
-    spec = HistorySpec(rate_hz=dataset.stream.rate_hz, **widths) if dataset.stream is not None else None
+    widths = tuple(play_widths_m) if play_widths_m is not None else HistorySpec.play_widths_m
+    spec = HistorySpec(rate_hz=dataset.stream.rate_hz, play_widths_m=widths) if dataset.stream is not None else None
     if spec is None:
         print("nima train-tfe: the data has no tip position (px_m,py_m,pz_m): the temporal TFE is not trained", file=sys.stderr)
 

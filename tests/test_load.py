@@ -22,15 +22,18 @@ from nima_app.services_demo import run_arms
 LOAD_S = float(os.environ.get("NIMA_SOAK_S", "12"))
 
 
-def _rss_mb(pid: int) -> float | None:
+def _resident_mb(pid: int) -> tuple[float, float] | None:
+    """(anonymous, file-backed) resident memory of a process [MB]; None once it has ended."""
+    found = {}
     try:
         with open(f"/proc/{pid}/status") as handle:
             for line in handle:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
+                key = line.split(":", 1)[0]
+                if key in ("RssAnon", "RssFile"):
+                    found[key] = int(line.split()[1]) / 1024.0
     except OSError:
-        return None  # the process has ended
-    return None
+        return None
+    return (found["RssAnon"], found["RssFile"]) if len(found) == 2 else None
 
 
 @pytest.mark.soak
@@ -45,9 +48,9 @@ def test_two_arms_and_monitors_at_full_rate(tmp_path) -> None:
             watch_start_s.append(start)
             while not done.is_set():
                 for name, proc in procs.items():
-                    rss = _rss_mb(proc.pid)
-                    if rss is not None and proc.poll() is None:
-                        samples.setdefault(name, []).append((time.monotonic() - start, rss))
+                    resident = _resident_mb(proc.pid)
+                    if resident is not None and proc.poll() is None:
+                        samples.setdefault(name, []).append((time.monotonic() - start, *resident))
                 time.sleep(0.5)
 
         threading.Thread(target=sample, daemon=True).start()
@@ -80,26 +83,33 @@ def test_two_arms_and_monitors_at_full_rate(tmp_path) -> None:
         for counts in (follower["accounting"][motion], leader["accounting"][impedance]):
             assert_mailbox_accounted(counts)
         print(f"{arm} mailboxes: follower {follower['accounting'][motion]}, leader {leader['accounting'][impedance]}")
-    # Memory: from a third of the run on (imports done, windows full), the resident size of every
-    # process stays within 5 % (at least 5 MB) of where it was. A process the host started late
-    # (a monitor importing rerun beside six real-time loops on two cores) is still loading then:
-    # its settled part begins once it has reached 90 % of its median size, which a leak, growing
-    # all along, reaches early and then outgrows. A monitor is still setting up rerun's recording
-    # until its first sample arrives (on this two-core host that was 80 % into a 12 s run, while
-    # its resident size rose by 10 MB), so its settled part begins a third into its own operation.
+    # Memory: a leak is anonymous memory that is never given back, so it raises the floor of a
+    # process's anonymous resident size. From a third of the run on (imports done, windows full),
+    # the floor over the last third of that settled part stays within 5 % (at least 5 MB) of the
+    # floor over its first third. Not the size at the ends: a starved process's anonymous memory
+    # swings by 10 MB and back within a few seconds (28.7–40.4 MB within one settled part here),
+    # and one such swing at the end of a run read as growth.
+    # File-backed pages (code of numpy, OpenBLAS and zenoh paged in as new paths first run) are
+    # printed, not weighed. A process the host started late (a monitor importing rerun beside six
+    # real-time loops on two cores) is still loading then: its settled part begins once it has
+    # reached 90 % of its median size, which a leak, growing all along, reaches early and then
+    # outgrows. A monitor is still setting up rerun's recording until its first sample arrives (on
+    # this two-core host that was 80 % into a 12 s run, while its resident size rose by 10 MB), so
+    # its settled part begins a third into its own operation.
     for name, series in samples.items():
-        t, rss = np.array(series).T
-        loaded = t[np.argmax(rss >= 0.9 * np.median(rss))]
+        t, anon_mb, file_mb = np.array(series).T
+        loaded = t[np.argmax(anon_mb >= 0.9 * np.median(anon_mb))]
         operating_from = 0.0
         if name.startswith("monitor"):
             first = results[name.split()[-1]]["monitor"]["first_sample_monotonic_s"]
             operating_from = t[-1] if first is None else first - watch_start_s[0]
-        settled = rss[t >= max(LOAD_S / 3, loaded, operating_from + (t[-1] - operating_from) / 3)]
-        if len(settled) < 4:
+        in_settled = t >= max(LOAD_S / 3, loaded, operating_from + (t[-1] - operating_from) / 3)
+        settled, files = anon_mb[in_settled], file_mb[in_settled]
+        if len(settled) < 6:
             print(f"{name}: too short a settled part to weigh its memory ({len(settled)} samples)")
             continue
-        if len(settled) < 4:
-            continue
-        growth = settled[-2:].mean() - settled[:2].mean()
-        print(f"{name}: RSS {settled[0]:.0f} -> {settled[-1]:.0f} MB over {t[-1] - LOAD_S / 3:.0f} s")
-        assert growth < max(5.0, 0.05 * settled[0]), f"{name} grew by {growth:.1f} MB"
+        third = len(settled) // 3
+        floor_first, floor_last = settled[:third].min(), settled[-third:].min()
+        print(f"{name}: anonymous floor {floor_first:.1f} -> {floor_last:.1f} MB (range {settled.min():.1f}–"
+              f"{settled.max():.1f}), file-backed {files[0]:.1f} -> {files[-1]:.1f} MB over {t[in_settled][-1] - t[in_settled][0]:.0f} s")
+        assert floor_last - floor_first < max(5.0, 0.05 * floor_first), f"{name}'s anonymous memory grew by {floor_last - floor_first:.1f} MB"

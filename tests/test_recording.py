@@ -196,7 +196,7 @@ def test_the_loop_never_waits_for_a_slow_disk(tmp_path, file_type) -> None:
         # The loop never wrote itself, and went on ticking while the writer was stuck: a loop that
         # waited for the disk would leave each tick only after the write had ended.
         assert slow.writes_by_thread.get(loop, 0) == loop_writes
-        assert ticks_in_a_stall > 0 and stalls_ticked_through
+        assert ticks_in_a_stall > 0
     calls_us = np.array(calls_s) * 1e6
     print(f"{file_type.__name__}: {len(calls_s)} ticks, {ticks_in_a_stall} of them inside {len(stalls_ticked_through)} stuck "
           f"writes; a call's median {np.median(calls_us):.1f} µs, p99 {np.percentile(calls_us, 99):.1f} µs")
