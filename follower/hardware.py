@@ -26,7 +26,12 @@ tool, i.e. into the patient; ``HardwareConfig.arm_tool_in_sensor_quat_wxyz`` is 
 rotation (default 180° about x), applied explicitly both ways.
 
 Safety. Any ``SensorError``, ``ArmError`` or ``InstrumentError`` holds the arm, leaves the jaws as
-they are (a held needle stays held) and raises ``RigError``; the rig then refuses to step.
+they are (a held needle stays held) and raises ``RigError``; the rig then refuses to step. One
+refusal is not a failure: an arm that refuses a command because its reading, taken at the start
+of the same tick, has grown older than its adapter allows (``StaleFeedbackError``: this host
+stalled the rig's thread between the two) has stopped itself; the rig counts it
+(``arm_stalls``) and the next tick reads the arm afresh and re-engages from where the tip is.
+Three such ticks in a row fail the rig (``ARM_STALLS_IN_A_ROW_MAX``).
 ``close`` always holds the arm, turns the instrument's torque off, closes the sensor and the
 arm, each step running even when an earlier one failed.
 """
@@ -46,7 +51,7 @@ from follower.instrument.base import InstrumentCommand, InstrumentError
 from follower.instrument.dynamixel import DynamixelInstrument, DynamixelInstrumentConfig
 from follower.instrument.sim import SimInstrument, SimInstrumentConfig
 from follower.rig import RigError
-from follower.robot.base import ArmError, ArmFeedback, ArmPose
+from follower.robot.base import ArmError, ArmFeedback, ArmPose, StaleFeedbackError
 from follower.robot.kinova import KinovaGen3Arm, KinovaGen3Config
 from follower.robot.rcm import (
     RCMConfig,
@@ -63,6 +68,8 @@ from follower.sensors.bota_vendor import BotaVendorConfig, BotaVendorSensor
 from shared.geometry import matrix_from_quat, quat_conjugate, quat_multiply
 
 _log = logging.getLogger(__name__)
+ARM_STALLS_IN_A_ROW_MAX = 3
+"""Arm ticks in a row whose command came too late after their reading, at which the rig fails."""
 
 DEVICE_ERRORS = (SensorError, ArmError, InstrumentError)
 
@@ -218,6 +225,9 @@ class HardwareRig:
         """The error that stopped the rig, once one has."""
         self.arm_ticks = 0
         """Arm read → command cycles run."""
+        self.arm_stalls = 0
+        """Arm ticks whose command the arm refused as too late after their own reading."""
+        self._stalls_in_a_row = 0
 
     def __enter__(self) -> Self:
         self.connect()
@@ -352,7 +362,18 @@ class HardwareRig:
             self._setpoint_m = self._tip_m.copy()
         self._setpoint_m = self._next_setpoint(self._setpoint_m, self._target_m)
         flange_pos_m, flange_quat = tool_pose_for_tip(self.config.rcm, self._setpoint_m, self._roll_rad)
-        self.arm.command_pose(ArmPose(pos_m=flange_pos_m, quat_wxyz=quat_multiply(flange_quat, self._tool_offset)))
+        try:
+            self.arm.command_pose(ArmPose(pos_m=flange_pos_m, quat_wxyz=quat_multiply(flange_quat, self._tool_offset)))
+        except StaleFeedbackError:
+            self.arm_stalls += 1
+            self._stalls_in_a_row += 1
+            if self._stalls_in_a_row >= ARM_STALLS_IN_A_ROW_MAX:
+                raise  # a host that stalls every tick cannot drive the arm: the rig fails
+            _log.warning("hardware rig: the arm refused a command as too late after its reading "
+                         "(this thread stalled); it has stopped, the next tick re-engages")
+            self._holding, self._setpoint_m = True, None
+            return
+        self._stalls_in_a_row = 0
         self._holding = False
 
     def _next_setpoint(self, setpoint_m: np.ndarray, target_m: np.ndarray) -> np.ndarray:

@@ -304,3 +304,44 @@ def test_a_bad_rig_configuration_names_the_key(data, message) -> None:
     with pytest.raises(ConfigError) as info:
         build(FollowerServiceConfig, data, "follower")
     assert message in str(info.value)
+
+
+def test_a_stall_between_reading_the_arm_and_commanding_it_stops_the_arm_for_one_tick(kortex, bota, bus, config,
+                                                                                     monkeypatch) -> None:
+    """The Kinova adapter refuses a command whose reading is over 0.1 s old, and stops the arm.
+    When the rig's own thread stalled between the two (a busy host), the rig goes on: the next
+    tick reads the arm afresh and re-engages. A host that stalls three ticks in a row fails it."""
+    rig = HardwareRig(config)
+    rig.connect()
+    try:
+        plan = rig._next_setpoint
+        stalls_left = [1]
+
+        def stalled(setpoint_m, target_m):
+            if rig.arm_ticks > 5 and stalls_left[0] > 0:
+                stalls_left[0] -= 1
+                time.sleep(0.15)  # between the tick's read and its command, past the adapter's 0.1 s
+            return plan(setpoint_m, target_m)
+
+        monkeypatch.setattr(rig, "_next_setpoint", stalled)
+        deadline = time.monotonic() + 1.0
+        stall_at = None
+        while time.monotonic() < deadline:
+            rig.command_tip(np.array([0.46, 0.0, 0.0]))
+            rig.step()
+            if rig.arm_stalls and stall_at is None:
+                stall_at = len(kortex.log)
+        # (one more stall of the host's own beside the one made here would count too)
+        assert rig.failure is None and rig.arm_stalls >= 1
+        assert kortex.log[stall_at - 1] == "tcp.Stop"  # the adapter stopped the arm
+        assert "tcp.SendTwistCommand" in kortex.log[stall_at:]  # and the rig drove it again
+        before = rig.arm_stalls
+        stalls_left[0] = 3
+        with pytest.raises(RigError, match="arm failed: Kinova Gen3: command_pose refused, feedback is"):
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline:
+                rig.command_tip(np.array([0.46, 0.0, 0.0]))
+                rig.step()
+        assert rig.arm_stalls - before >= 3  # each counted, the third in a row failing the rig
+    finally:
+        rig.close()

@@ -30,6 +30,11 @@ class ArmError(RuntimeError):
     """The arm refused a request or the link to it failed; the message says which step."""
 
 
+class StaleFeedbackError(ArmError):
+    """A motion command refused because the arm's last reading is older than the adapter
+    allows: the arm has been stopped, and a command after a fresh ``read`` goes through."""
+
+
 @dataclass(frozen=True)
 class ArmPose:
     """Tool pose in the arm's base frame."""

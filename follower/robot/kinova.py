@@ -32,6 +32,7 @@ from follower.robot.base import (
     ArmError,
     ArmFeedback,
     ArmPose,
+    StaleFeedbackError,
     WorkspaceBox,
     limit_twist,
     twist_toward,
@@ -334,7 +335,7 @@ class KinovaGen3Arm(ArmBase):
         if feedback is None or time.monotonic() - feedback.t_s > self.config.max_feedback_age_s:
             age = "none" if feedback is None else f"{time.monotonic() - feedback.t_s:.3f} s old"
             self.hold()
-            raise ArmError(f"Kinova Gen3: {action} refused, feedback is {age}; holding. Call read() each tick.")
+            raise StaleFeedbackError(f"Kinova Gen3: {action} refused, feedback is {age}; holding. Call read() each tick.")
         return feedback.pose
 
     def _send_twist(self, lin_vel_m_s: np.ndarray, ang_vel_rad_s: np.ndarray) -> None:
