@@ -164,6 +164,7 @@ def summarize(result: dict, duration_s: float, round_trip_s: float = 0.0) -> dic
             "degraded": bool(degraded), "degraded_reasons": sorted(degraded), "render": render,
             "max_force_n": float(np.max(np.linalg.norm(leader["rendered_n"], axis=1))) if len(t) else 0.0,
             "max_true_force_n": float(np.max(np.linalg.norm(follower["true_n"], axis=1))) if len(follower["true_n"]) else 0.0,
+            "max_measured_force_n": float(np.max(np.linalg.norm(follower["measured_n"], axis=1))) if len(follower["measured_n"]) else 0.0,
             "leader_loop": result["leader"]["loop"], "follower_loop": result["follower"]["loop"],
             "latency_ms": result["leader"]["latency_ms"], "invalid": result["leader"]["invalid"] + result["follower"]["motion_invalid"]}
 
