@@ -240,6 +240,28 @@ def test_an_ensemble_is_its_members_mean_in_one_network(net) -> None:
         ensemble_params([])
 
 
+def test_an_ensembles_blocks_are_multiplied_alone_and_a_dense_layer_is_not_taken_for_them() -> None:
+    """The single-sample path multiplies an ensemble's hidden layers block by block; a network
+    whose config says members but whose hidden layers are not block-diagonal is run densely.
+    Both give the documented network's output."""
+    import dataclasses
+
+    from follower.tfe.inference import ensemble_params
+
+    members = [_random_params((16, 16, 16), seed=s) for s in range(4)]
+    ensemble = ensemble_params(members)
+    x = np.random.default_rng(9).normal(size=(40, 7))
+    mean = np.mean([_reference_forward(m, x) for m in members], axis=0)
+    model = NumpyTFE(ensemble)
+    assert model.members == 4 and model.blocked_layers == 2
+    np.testing.assert_allclose(np.array([model.predict(xi) for xi in x]), mean, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(model.predict(x), mean, rtol=1e-10, atol=1e-12)
+    dense = dataclasses.replace(_random_params((64, 64, 64)), config={"members": 4})
+    model = NumpyTFE(dense)
+    assert model.blocked_layers == 0
+    np.testing.assert_allclose(np.array([model.predict(xi) for xi in x]), _reference_forward(dense, x), rtol=1e-10, atol=1e-12)
+
+
 def test_early_stopping_restores_the_best_epoch(net) -> None:
     # Targets unrelated to the inputs: the validation loss stops improving at once, and the
     # network then over-fits the training split.

@@ -19,7 +19,9 @@ Export format: one ``.npz`` archive (read with ``allow_pickle=False``) holding
 The network is y_n = W{L-1} · relu(… relu(W0 · x_n + b0) …) + b{L-1} (+ S · x_n). ``NumpyTFE`` folds the
 normalisations into the first and the last layer and the biases into the matrices once, at
 load, so that a single-sample prediction is two numpy calls per layer into preallocated
-buffers; a linear path is a block of the last layer's matrix.
+buffers; a linear path is a block of the last layer's matrix. An ensemble's hidden layers are
+block-diagonal (``ensemble_params``); the single-sample path multiplies their blocks alone, one
+stacked product per layer, instead of a matrix that is mostly zeros.
 """
 
 from __future__ import annotations
@@ -224,6 +226,20 @@ def _folded(params: TFEParams) -> tuple[list[np.ndarray], list[np.ndarray], np.n
     return ws, bs, skip
 
 
+def _diagonal_blocks(w: np.ndarray, k: int) -> np.ndarray | None:
+    """(k, rows / k, cols / k): the k diagonal blocks of ``w`` when it is block-diagonal with
+    k equal blocks (the hidden layers of an ensemble of k members), else None."""
+    rows, cols = w.shape
+    if k < 2 or rows % k or cols % k:
+        return None
+    r, c = rows // k, cols // k
+    blocks = np.stack([w[j * r:(j + 1) * r, j * c:(j + 1) * c] for j in range(k)])
+    off = w.copy()
+    for j in range(k):
+        off[j * r:(j + 1) * r, j * c:(j + 1) * c] = 0.0
+    return np.ascontiguousarray(blocks) if not np.any(off) else None
+
+
 class NumpyTFE:
     """The TFE forward pass in numpy.
 
@@ -240,6 +256,9 @@ class NumpyTFE:
         self._w = [np.ascontiguousarray(w) for w in ws]
         self._b = bs
         self.n_inputs = n_in = len(params.x_mean)
+        members = params.config.get("members", 1) if isinstance(params.config, Mapping) else 1
+        self.members = members if isinstance(members, int) and not isinstance(members, bool) and members > 1 else 1
+        """Networks averaged in this one (``ensemble_params``; 1: a single network)."""
         # The single-sample path: augmented matrices [W | b] on buffers [h, 1]. The inputs live in
         # the last layer's buffer, [x, 1, h], so that a linear path is a block of its matrix.
         widths = [w.shape[0] for w in ws[:-1]]
@@ -271,11 +290,22 @@ class NumpyTFE:
                 dest = last_in[n_in + 1:]
             else:
                 dest = bufs[i + 1][: w.shape[0]]
-            self._steps.append((np.ascontiguousarray(wb), bufs[i] if not (last and widths) else last_in, dest, not last))
+            blocks = _diagonal_blocks(w, self.members) if 0 < i < len(ws) - 1 else None
+            if blocks is not None:  # (members, out, in) @ (members, in, 1) and the bias
+                k = self.members
+                src = bufs[i][: w.shape[1]].reshape(k, -1, 1)
+                self._steps.append((blocks, b.reshape(k, -1, 1), src, dest.reshape(k, -1, 1), True))
+                continue
+            self._steps.append((np.ascontiguousarray(wb), None, bufs[i] if not (last and widths) else last_in, dest, not last))
 
     @classmethod
     def load(cls, path: str | Path) -> "NumpyTFE":
         return cls(load_params(path))
+
+    @property
+    def blocked_layers(self) -> int:
+        """Hidden layers the single-sample path multiplies block by block (an ensemble's)."""
+        return sum(bias is not None for _, bias, _, _, _ in self._steps)
 
     @property
     def input(self) -> np.ndarray:
@@ -285,9 +315,13 @@ class NumpyTFE:
 
     def predict_input(self) -> np.ndarray:
         """The output (3,) for the sample in ``input`` (a new array)."""
-        dot, maximum = np.dot, np.maximum
-        for wb, src, dest, relu in self._steps:
-            dot(wb, src, out=dest)
+        dot, matmul, add, maximum = np.dot, np.matmul, np.add, np.maximum
+        for wb, bias, src, dest, relu in self._steps:
+            if bias is None:
+                dot(wb, src, out=dest)
+            else:
+                matmul(wb, src, out=dest)
+                add(dest, bias, out=dest)
             if relu:
                 maximum(dest, 0.0, out=dest)
         return self._out.copy()
