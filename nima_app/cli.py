@@ -576,10 +576,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train-tfe", help="train the tip-force extractors (torch) and export them for the follower",
                        description="Trains the temporal TFE (the current sample, a 40 ms history and hysteresis states; "
-                                   "two 3 x 64 ReLU networks averaged, one with --quick) and the thesis' TFE (7 inputs: sensor force + quaternion; 11 x 64 ReLU), and "
+                                   "four 3 x 64 ReLU networks averaged, one with --quick) and the thesis' TFE (7 inputs: sensor force + quaternion; 11 x 64 ReLU), and "
                                    "fits the physics baseline, each on the block split and on the thesis' per-sample random "
-                                   "split, on the simulated experiment or a recording; exports them for numpy inference and "
-                                   "reports each on its test split, on another path and without contact.")
+                                   "split, on the simulated experiment (40 000 samples, half of its segments fine manipulation: "
+                                   "millimetres at a few mm/s, where the seal grips hardest) or a recording; exports them for "
+                                   "numpy inference and reports each on its test split, on another path, on a path of the "
+                                   "training's kind and without contact.")
     p.add_argument("--out", required=True, help="the temporal TFE's file (.npz); the thesis network and the physics baseline "
                                                 "go beside it as OUT.thesis.npz and OUT.physics.npz")
     p.add_argument("--json", help="write the report to this file")

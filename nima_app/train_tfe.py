@@ -1,12 +1,13 @@
 """``nima train-tfe``: train the tip-force extractors and report every one on the same data.
 
-Data: the simulated experiment (2) of §3.3.4 (25 000 samples; ``--quick``: 5 000 and at most
-40 epochs) or a real recording (``--data``, layout in ``follower/tfe/dataset.py``).
+Data: the simulated experiment (2) of §3.3.4 (40 000 samples; ``--quick``: 5 000 and at most
+40 epochs), half of its segments fine manipulation (``FINE_SHARE``), or a real recording
+(``--data``, layout in ``follower/tfe/dataset.py``).
 
 Three extractors, each fitted twice, once on each split of the same samples:
 
 * ``temporal`` — the temporal TFE: the current sample, a tapped 40 ms history and play-operator
-  hysteresis states (``follower.tfe.features``) → 3 × 64 ReLU → 3, two such networks from
+  hysteresis states (``follower.tfe.features``) → 3 × 64 ReLU → 3, four such networks from
   different starting weights averaged (one with ``--quick``). It needs the recording at the
   sensor's rate with the tip position (every simulated experiment has it);
 * ``thesis``   — the thesis' network: 7 inputs (sensor force, quaternion; ``--with-velocity``
@@ -17,7 +18,9 @@ Three extractors, each fitted twice, once on each split of the same samples:
 The splits: ``block`` keeps ``--split-block`` consecutive samples together (the test error then
 approaches the error on a new path), ``random`` is the thesis' per-sample split (test samples lie
 between training samples a few milliseconds away). For simulated data every extractor is also
-evaluated on another contact path and on a no-contact path of the same rig (true tip force zero).
+evaluated on another contact path (the workspace's segments alone), on a path of the training's
+kind (``fine_path``: half of it fine manipulation) and on a no-contact path of the same rig (true
+tip force zero), none of which it was trained on.
 
 Files: ``--out`` is the block-split temporal TFE (the thesis network when the data has no
 stream), beside it ``<out>.thesis.npz`` and ``<out>.physics.npz`` (the other two, block split;
@@ -34,9 +37,19 @@ from pathlib import Path
 import numpy as np
 
 SPLITS = ("block", "random")
-TEMPORAL_MEMBERS = 2
-"""Networks averaged in the temporal TFE (``TFEConfig.members``); ``--quick`` trains one."""
+TEMPORAL_MEMBERS = 4
+"""Networks averaged in the temporal TFE (``TFEConfig.members``); ``--quick`` trains one. Networks
+trained alike err alike only in part: end to end in the lab (NIMA+memory, no delay) one rig's
+TFE of two networks gave 0.077 N, and of four 0.063 N."""
 EXTRACTORS = ("temporal", "thesis", "physics")
+SAMPLES, QUICK_SAMPLES = 40_000, 5_000
+"""The simulated experiment's samples (2 kHz / 16: 320 s of motion), and with ``--quick``."""
+FINE_SHARE = 0.5
+"""The simulated experiment's share of fine-manipulation segments (``dataset.simulate``): without
+them the seal's breakaway range is visited only as segments start and stop, and the temporal
+TFE underestimates its grip by 0.1 N across the shaft wherever the tip moves slower than
+3 mm/s in the lab's scenario."""
+EVAL_SETS = ("new_path", "fine_path", "no_contact")
 
 
 def error_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
@@ -101,7 +114,10 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     if out.is_dir():
         return fail(f"--out {out}: cannot write: it is a folder")
     try:
-        dataset = load_csv(data, rate_hz=rate_hz) if data else simulate(samples=5_000 if quick else 25_000, seed=seed)
+        if data:
+            dataset = load_csv(data, rate_hz=rate_hz)
+        else:
+            dataset = simulate(samples=QUICK_SAMPLES if quick else SAMPLES, seed=seed, fine_share=FINE_SHARE)
     except ValueError as exc:
         return fail(str(exc))
     has_velocity = bool(np.all(np.isfinite(dataset.tip_vel_m_s)))
@@ -114,9 +130,11 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
 
     sets = {"data": _inputs(dataset, with_velocity, spec)}
     if not data:
-        # Another contact path and a no-contact path on the same simulated rig: generalisation.
+        # Other paths on the same simulated rig: generalisation.
         n_other = 1_200 if quick else 5_000
         sets["new_path"] = _inputs(simulate(samples=n_other, seed=seed, contact=True, path_seed=seed + 98), with_velocity, spec)
+        sets["fine_path"] = _inputs(simulate(samples=n_other, seed=seed, contact=True, path_seed=seed + 97,
+                                             fine_share=FINE_SHARE), with_velocity, spec)
         sets["no_contact"] = _inputs(simulate(samples=n_other, seed=seed, contact=False, path_seed=seed + 99), with_velocity, spec)
 
     def config_for(name: str, block: int) -> TFEConfig:
@@ -165,7 +183,7 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
                     curves[name] = result
             test_set = _subset(sets["data"], part.test)
             entry["test"] = error_metrics(_predict(name, model, test_set), test_set.y)
-            for other in ("new_path", "no_contact"):
+            for other in EVAL_SETS:
                 if other in sets:
                     entry[other] = error_metrics(_predict(name, model, sets[other]), sets[other].y)
             report["extractors"].setdefault(name, {})[split] = entry
@@ -185,7 +203,7 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
         return fail(f"cannot write {exc.filename or out}: {exc.strerror or exc}")
     # The keys the report had before: the saved network's block-split figures and the baseline's.
     legacy = report["extractors"][main]["block"]
-    report.update({k: legacy[k] for k in ("test", "new_path", "no_contact", "epochs", "best_epoch") if k in legacy})
+    report.update({k: legacy[k] for k in ("test", *EVAL_SETS, "epochs", "best_epoch") if k in legacy})
     report["model"] = main
     if "physics" in report["extractors"]:
         report["baseline"] = report["extractors"]["physics"]["block"]
@@ -209,7 +227,7 @@ def _print_report(report: dict) -> None:
     fmt = lambda v: "/".join(f"{x:.3f}" for x in v)  # noqa: E731
     print(f"TFE: {report['samples']} samples; MAE per axis x/y/z [N]; block split of {report['split_block']} samples, "
           "random = the thesis' per-sample split")
-    columns = [("test", "test"), ("new_path", "new path"), ("no_contact", "no contact")]
+    columns = [("test", "test"), ("new_path", "new path"), ("fine_path", "fine path"), ("no_contact", "no contact")]
     print(f"  {'extractor':<10} {'split':<7} " + " ".join(f"{title:>17}" for _, title in columns))
     for name, splits in report["extractors"].items():
         for split, entry in splits.items():

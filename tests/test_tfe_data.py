@@ -70,6 +70,20 @@ def test_csv_round_trip_and_errors(data, tmp_path) -> None:
         load_csv(bad)
 
 
+def test_fine_manipulation_moves_the_tip_by_millimetres_at_a_few_mm_per_s() -> None:
+    from follower.tfe.dataset import FINE_SPAN_M
+
+    coarse, fine = simulate(samples=1500, seed=0), simulate(samples=1500, seed=0, fine_share=1.0)
+    steps = int(0.4 * 2000)
+    for data, share in ((coarse, None), (fine, 1.0)):
+        moves = np.abs(np.diff(data.stream.tip_pos_m[steps - 1::steps], axis=0)).max(axis=0)
+        slow = np.mean(np.linalg.norm(data.stream.tip_vel_m_s, axis=1) < 0.005)
+        if share is None:  # the workspace's segments: centimetres, slower than 5 mm/s only as they turn
+            assert moves.max() > 10 * FINE_SPAN_M and slow < 0.05
+        else:  # each segment within its reach along every axis (the arm's lag keeps it inside)
+            assert np.all(moves <= FINE_SPAN_M) and slow > 0.3
+
+
 def test_train_tfe_quick_end_to_end(tmp_path) -> None:
     pytest.importorskip("torch")
     model, report = tmp_path / "tfe.npz", tmp_path / "tfe.json"
@@ -82,7 +96,7 @@ def test_train_tfe_quick_end_to_end(tmp_path) -> None:
     for name, splits in r["extractors"].items():
         assert set(splits) == {"block", "random"}
         for entry in splits.values():
-            for key in ("test", "new_path", "no_contact"):
+            for key in ("test", "new_path", "fine_path", "no_contact"):
                 assert len(entry[key]["mae_n"]) == len(entry[key]["maxae_n"]) == len(entry[key]["rmse_n"]) == 3
             if name != "physics":
                 assert 1 <= entry["epochs"] <= 40

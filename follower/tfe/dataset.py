@@ -30,6 +30,8 @@ CSV_INPUTS = ("fx_robot_n", "fy_robot_n", "fz_robot_n", "qw", "qx", "qy", "qz")
 CSV_OUTPUTS = ("fx_tip_n", "fy_tip_n", "fz_tip_n")
 CSV_VELOCITY = ("vx_m_s", "vy_m_s", "vz_m_s")
 CSV_POSITION = ("px_m", "py_m", "pz_m")
+FINE_SPAN_M = 0.003
+"""Fine manipulation's reach per segment along each axis (``simulate``)."""
 
 
 @dataclass(frozen=True)
@@ -78,13 +80,22 @@ class TFEDataset:
 
 
 def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: WorldConfig | None = None,
-             every: int = 16, segment_s: float = 0.4, path_seed: int | None = None) -> TFEDataset:
+             every: int = 16, segment_s: float = 0.4, path_seed: int | None = None, fine_share: float = 0.0,
+             fine_span_m: float = FINE_SPAN_M) -> TFEDataset:
     """The thesis' experiment (2) on the simulated world: ``samples`` at 2 kHz / ``every``.
 
     ``seed`` picks the world (its true tissue, trocar, tool and sensor parameters: the rig);
     ``path_seed`` the arm's waypoints, so that a second experiment on the same rig (the
     no-contact one) uses the same seed and another path. Every sensor sample is kept in the
-    data set's ``stream``, the samples are every ``every``-th of them."""
+    data set's ``stream``, the samples are every ``every``-th of them.
+
+    Each segment of ``segment_s`` goes to a random waypoint of the workspace (±40 mm across,
+    half of them pressing into the tissue with ``contact``), or, with probability
+    ``fine_share``, is fine manipulation: a move of up to ``fine_span_m`` along each axis from
+    where the tip is. The workspace's segments average about 125 mm/s and pass through the
+    seal's Stribeck range (a few mm/s) only as they start and stop, too briefly for its
+    bristles to settle; handling tissue moves the tip by millimetres at a few mm/s, turning
+    often, where the seal grips with its breakaway force."""
     world_cfg = world or WorldConfig()
     sim = SurgicalWorld(world_cfg, seed=seed)
     rng = np.random.default_rng(seed + 1000 if path_seed is None else path_seed)
@@ -97,9 +108,14 @@ def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: 
     start = home.copy()
     k = 0
     while k < total:
-        target = np.array([rng.uniform(-0.04, 0.04), rng.uniform(-0.04, 0.04), rng.uniform(low_z, 0.03)])
-        if contact and rng.random() < 0.5:
-            target[2] = rng.uniform(-0.010, -0.001)  # half the segments press in, up to ~6 N
+        if fine_share > 0.0 and rng.random() < fine_share:  # no draw without: the paths of before
+            target = start + rng.uniform(-fine_span_m, fine_span_m, 3)
+            target[:2] = np.clip(target[:2], -0.04, 0.04)
+            target[2] = np.clip(target[2], low_z, 0.03)
+        else:
+            target = np.array([rng.uniform(-0.04, 0.04), rng.uniform(-0.04, 0.04), rng.uniform(low_z, 0.03)])
+            if contact and rng.random() < 0.5:
+                target[2] = rng.uniform(-0.010, -0.001)  # half the segments press in, up to ~6 N
         for j in range(steps_per_segment):
             s = smootherstep((j + 1) / steps_per_segment)
             sim.command_tip(start + s * (target - start))
