@@ -73,15 +73,17 @@ def test_csv_round_trip_and_errors(data, tmp_path) -> None:
 def test_fine_manipulation_moves_the_tip_by_millimetres_at_a_few_mm_per_s() -> None:
     from follower.tfe.dataset import FINE_SPAN_M
 
-    coarse, fine = simulate(samples=1500, seed=0), simulate(samples=1500, seed=0, fine_share=1.0)
-    steps = int(0.4 * 2000)
-    for data, share in ((coarse, None), (fine, 1.0)):
-        moves = np.abs(np.diff(data.stream.tip_pos_m[steps - 1::steps], axis=0)).max(axis=0)
-        slow = np.mean(np.linalg.norm(data.stream.tip_vel_m_s, axis=1) < 0.005)
-        if share is None:  # the workspace's segments: centimetres, slower than 5 mm/s only as they turn
-            assert moves.max() > 10 * FINE_SPAN_M and slow < 0.05
-        else:  # each segment within its reach along every axis (the arm's lag keeps it inside)
-            assert np.all(moves <= FINE_SPAN_M) and slow > 0.3
+    def moves_and_slow_share(data):
+        """Each 0.4 s segment's largest move along an axis [m], and the share of samples slower than 5 mm/s."""
+        ends = data.stream.tip_pos_m[799::800]
+        return np.abs(np.diff(ends, axis=0)).max(axis=1), np.mean(np.linalg.norm(data.stream.tip_vel_m_s, axis=1) < 0.005)
+
+    # The workspace's segments: centimetres, slower than 5 mm/s only as they start and stop.
+    moves, slow = moves_and_slow_share(simulate(samples=1500, seed=0))
+    assert moves.max() > 10 * FINE_SPAN_M and slow < 0.05
+    # Fine manipulation: each segment within its reach along every axis (the arm's lag keeps it inside).
+    moves, slow = moves_and_slow_share(simulate(samples=1500, seed=0, fine_share=1.0))
+    assert moves.max() <= FINE_SPAN_M and slow > 0.3
 
 
 def test_train_tfe_quick_end_to_end(tmp_path) -> None:
