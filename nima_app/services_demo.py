@@ -140,6 +140,11 @@ def crosstalk(results: dict[str, dict]) -> dict[str, dict]:
     return report
 
 
+def _peak_n(forces_n: np.ndarray) -> float:
+    """The largest magnitude in a series of forces (n, 3) [N]; 0 for an empty one."""
+    return float(np.max(np.linalg.norm(forces_n, axis=1))) if len(forces_n) else 0.0
+
+
 def summarize(result: dict, duration_s: float, round_trip_s: float = 0.0) -> dict:
     """Errors compare the force rendered at t with the follower's measurement when the motion
     sent at t has arrived (t + half the round trip), and with zero once the hand has let go,
@@ -162,9 +167,8 @@ def summarize(result: dict, duration_s: float, round_trip_s: float = 0.0) -> dic
     degraded |= {f"follower: {reason}" for reason in result["follower"].get("identification", {}).get("degraded_reasons", ())}
     return {"duration_s": duration_s, "keys": rates, "total_kbit_s": total_kbit_s,
             "degraded": bool(degraded), "degraded_reasons": sorted(degraded), "render": render,
-            "max_force_n": float(np.max(np.linalg.norm(leader["rendered_n"], axis=1))) if len(t) else 0.0,
-            "max_true_force_n": float(np.max(np.linalg.norm(follower["true_n"], axis=1))) if len(follower["true_n"]) else 0.0,
-            "max_measured_force_n": float(np.max(np.linalg.norm(follower["measured_n"], axis=1))) if len(follower["measured_n"]) else 0.0,
+            "max_force_n": _peak_n(leader["rendered_n"]), "max_true_force_n": _peak_n(follower["true_n"]),
+            "max_measured_force_n": _peak_n(follower["measured_n"]),
             "leader_loop": result["leader"]["loop"], "follower_loop": result["follower"]["loop"],
             "latency_ms": result["leader"]["latency_ms"], "invalid": result["leader"]["invalid"] + result["follower"]["motion_invalid"]}
 
