@@ -486,7 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "and DFR at each round-trip delay; prints a table of errors per phase (rendered force against "
                                    "the force measured for the same motion, and against the noise-free tip force; once the "
                                    "hand lets go, against zero), peak force, nonlinear share, kick-back after release and "
-                                   "stability. Progress goes to stderr.")
+                                   "stability, then the extractor's own error (the follower's tip force against the noise-free "
+                                   "one, per phase and axis). Progress goes to stderr.")
     p.add_argument("--scenario", default="peg-transfer", choices=("peg-transfer",))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--round-trips-s", type=parse_round_trips, default=(0.0, 0.05, 0.3, 1.0), metavar="LIST",

@@ -14,6 +14,10 @@ and spent less than 50 ms at the device's force limit: a loop that rings or runs
 neither. Kick-back (``nima_app/metrics.py``): the time from letting go until the rendered force
 stays below 0.05 N; ``settled`` is False, and the time a lower bound, when it never does.
 
+``extraction`` is the extractor's own error, per phase: the follower's tip-force estimate against
+the world's noise-free tip force, MAE per axis at the sensor's rate. Every feedback method feeds
+on that estimate, so it tells how much of a method's error the extractor brought in.
+
 Runs go to a pool of processes; each reports how far it has simulated through a queue, so a
 ``progress`` object sees the runs advance, not only finish.
 """
@@ -34,7 +38,7 @@ import numpy as np
 from follower.world import WorldConfig
 from follower.zeroing import ZeroingConfig
 from nima_app.lab import LabConfig, LabRun, run_lab
-from nima_app.metrics import error_stats, first_touch_unknown, kickback, kickback_ms_text, phase_stats
+from nima_app.metrics import axis_mae, error_stats, first_touch_unknown, kickback, kickback_ms_text, phase_stats
 from nima_app.scenario import PHASES, SCENARIOS
 
 METHODS = ("nima", "memory", "nima+memory", "ima", "dfr")
@@ -79,6 +83,7 @@ def summarize_run(run: LabRun, scenario, round_trip_s: float) -> dict:
     max_force = float(rendered_mag.max())
     t_touch, unknown = first_touch_unknown(run.leader_t_s, true, round_trip_s)
     contact = phase == PHASES.index("contact")
+    follower_phase = scenario.phase_index(run.follower_t_s)
     return {
         "method": cfg.method,
         "round_trip_s": round_trip_s,
@@ -86,6 +91,7 @@ def summarize_run(run: LabRun, scenario, round_trip_s: float) -> dict:
         "phases_vs_true": phase_errors(run, true, phase, "true"),
         "first_touch": {"t_s": t_touch, "unknown_s": round_trip_s,
                         "contact_after": error_stats(run.rendered_n, measured, contact & ~unknown)},
+        "extraction": {name: axis_mae(run.measured_n, run.true_n, follower_phase == k) for k, name in enumerate(PHASES)},
         "max_force_n": max_force,
         "max_true_force_n": max_true,
         "saturated_s": saturated_s,
@@ -236,7 +242,24 @@ def format_table(report: dict) -> str:
                      + f"{'yes' if r['stable'] else 'NO':>8s}")
     lines.append("kick ms: time after the hand lets go until the rendered force stays below 0.05 N "
                  "(≥: not before the run ends)")
+    extraction = _extraction_text(report["results"])
+    if extraction:
+        lines.append(extraction)
     return "\n".join(lines)
+
+
+def _extraction_text(results: list[dict]) -> str:
+    """One line: the extractor's own error per phase, axis by axis, averaged over the runs
+    (empty for a report without it)."""
+    parts = []
+    for name in PHASES:
+        per_run = [r["extraction"][name] for r in results if r.get("extraction", {}).get(name) is not None]
+        if per_run:
+            parts.append(f"{name} " + "/".join(f"{v:.3f}" for v in np.mean(per_run, axis=0)))
+    if not parts:
+        return ""
+    return ("tip force extracted in the follower against the noise-free one, MAE x/y/z [N], mean of the runs: "
+            + ", ".join(parts))
 
 
 def write_json(path: str | Path, report: dict) -> None:

@@ -44,6 +44,15 @@ def error_stats(rendered_n: np.ndarray, reference_n: np.ndarray, mask: np.ndarra
     return {"mae_n": float(err.mean()), "sd_n": float(err.std()), "samples": int(err.size)}
 
 
+def axis_mae(estimate_n: np.ndarray, reference_n: np.ndarray, mask: np.ndarray | None = None) -> list[float] | None:
+    """MAE of each axis of ``estimate_n`` against ``reference_n`` over the samples in ``mask``
+    (all by default); None when there are none."""
+    err = np.abs(np.asarray(estimate_n, dtype=float) - np.asarray(reference_n, dtype=float))
+    if mask is not None:
+        err = err[np.asarray(mask, dtype=bool)]
+    return [float(v) for v in err.mean(axis=0)] if len(err) else None
+
+
 def first_touch_unknown(t_s: np.ndarray, reference_n: np.ndarray, round_trip_s: float, on_n: float = 0.3) -> tuple[float | None, np.ndarray]:
     """When the hand first touched (the first sample whose reference force reaches ``on_n``)
     and the samples of the round trip after it: news of a contact reaches the leader one round

@@ -41,6 +41,7 @@ def test_eval_exits_zero_and_prints_a_line_per_method(eval_run) -> None:
     by = {r[0]: r for r in rows}
     assert by["dfr"][-3:-1] == ["≥", "2000"]  # DFR never lets go of the handle: a lower bound
     assert "released: zero" in proc.stdout
+    assert "tip force extracted in the follower against the noise-free one, MAE x/y/z [N], mean of the runs: free " in proc.stdout
     assert f"wrote {json_path}" in proc.stdout
     for name in ("forces.png", "error_histograms.png", "orders.png"):
         assert str(plots / name) in proc.stdout
@@ -78,6 +79,10 @@ def test_eval_json_matches_the_schema(eval_run) -> None:
         assert set(r["kickback"]) >= {"peak_after_release_n", "time_to_below_0_05_n_s", "settled"}
         assert r["kickback"]["time_to_below_0_05_n_s"] >= 0.0
         assert isinstance(r["stable"], bool)
+        # the nominal compensation's own error, per phase and axis
+        assert set(r["extraction"]) == {"free", "contact", "released"}
+        for mae in r["extraction"].values():
+            assert len(mae) == 3 and all(math.isfinite(v) and v > 0.0 for v in mae)
     by = {r["method"]: r for r in results}
     assert by["ima"]["nonlinear_fraction"] == 0.0
     assert by["nima"]["nonlinear_fraction"] > 0.0

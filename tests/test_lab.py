@@ -192,5 +192,11 @@ def test_the_noisy_oracle_is_the_true_force_plus_the_sensors_noise() -> None:
     noise_n = LabConfig().world.noise_n
     assert np.all(np.abs(error.mean(axis=0)) < 0.1 * noise_n)
     np.testing.assert_allclose(error.std(axis=0), noise_n, rtol=0.1)
+    # The summary's extraction error is that noise, axis by axis and phase by phase: the MAE of
+    # white noise is its SD × √(2/π); the noise-free oracle's is zero.
+    for phase, mae in summarize_run(noisy, short, 0.0)["extraction"].items():
+        np.testing.assert_allclose(mae, noise_n * math.sqrt(2.0 / math.pi), rtol=0.15, err_msg=phase)
+    exact = summarize_run(run_lab(LabConfig(method="nima", extractor="true"), short), short, 0.0)["extraction"]
+    assert exact == {phase: [0.0, 0.0, 0.0] for phase in ("free", "contact", "released")}
     with pytest.raises(ValueError, match="true\\+noise"):
         run_lab(LabConfig(extractor="oracle"), short)
