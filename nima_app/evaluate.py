@@ -242,22 +242,18 @@ def format_table(report: dict) -> str:
                      + f"{'yes' if r['stable'] else 'NO':>8s}")
     lines.append("kick ms: time after the hand lets go until the rendered force stays below 0.05 N "
                  "(≥: not before the run ends)")
-    extraction = _extraction_text(report["results"])
-    if extraction:
-        lines.append(extraction)
+    lines.append(_extraction_text(report["results"]))
     return "\n".join(lines)
 
 
 def _extraction_text(results: list[dict]) -> str:
-    """One line: the extractor's own error per phase, axis by axis, averaged over the runs
-    (empty for a report without it)."""
+    """One line: the extractor's own error per phase, axis by axis, averaged over the runs that
+    have samples in that phase."""
     parts = []
     for name in PHASES:
-        per_run = [r["extraction"][name] for r in results if r.get("extraction", {}).get(name) is not None]
+        per_run = [r["extraction"][name] for r in results if r["extraction"][name] is not None]
         if per_run:
             parts.append(f"{name} " + "/".join(f"{v:.3f}" for v in np.mean(per_run, axis=0)))
-    if not parts:
-        return ""
     return ("tip force extracted in the follower against the noise-free one, MAE x/y/z [N], mean of the runs: "
             + ", ".join(parts))
 

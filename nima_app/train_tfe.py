@@ -227,7 +227,7 @@ def _print_report(report: dict) -> None:
     fmt = lambda v: "/".join(f"{x:.3f}" for x in v)  # noqa: E731
     print(f"TFE: {report['samples']} samples; MAE per axis x/y/z [N]; block split of {report['split_block']} samples, "
           "random = the thesis' per-sample split")
-    columns = [("test", "test"), ("new_path", "new path"), ("fine_path", "fine path"), ("no_contact", "no contact")]
+    columns = [(key, key.replace("_", " ")) for key in ("test", *EVAL_SETS)]
     print(f"  {'extractor':<10} {'split':<7} " + " ".join(f"{title:>17}" for _, title in columns))
     for name, splits in report["extractors"].items():
         for split, entry in splits.items():
