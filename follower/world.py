@@ -165,6 +165,12 @@ class WorldConfig:
     tool_mass_kg: float = 0.8
     peg_mass_kg: float = 0.002
     noise_n: float = 0.03
+    noise_draw: int = 0
+    """Which draw of the sensor's noise: 0 is the rig's own stream (the same seed, the same noise
+    as always); any other draws it from a stream of its own, so that one rig (its tissue, trocar,
+    tool and offset) can be run again under other noise. A result of one draw carries that
+    draw's luck: end to end, NIMA's contact error on one rig moves by several hundredths of a
+    newton from draw to draw."""
     bias_max_n: float = 2.0
     offset_drift_n: float = 0.0
     """The sensor's offset drifts by up to ± this [N] per axis, as a strain gauge warming up:
@@ -178,6 +184,8 @@ class WorldConfig:
     def __post_init__(self) -> None:
         if self.trocar_law not in TROCAR_LAWS:
             raise ValueError(f"trocar_law must be one of {', '.join(TROCAR_LAWS)}, got {self.trocar_law!r}")
+        if not isinstance(self.noise_draw, int) or isinstance(self.noise_draw, bool) or self.noise_draw < 0:
+            raise ValueError(f"noise_draw must be a non-negative integer, got {self.noise_draw!r}")
         if not (self.offset_drift_time_s > 0.0):
             raise ValueError(f"offset_drift_time_s must be > 0, got {self.offset_drift_time_s!r}")
         if isinstance(self.tissue, Mapping):
@@ -224,7 +232,9 @@ class SurgicalWorld:
         self.rcm_m = np.array(cfg.rcm_m, dtype=float)
         self.home_tip_m = np.array(cfg.home_tip_m, dtype=float)
         self.robot = SimRobot(SimRobotConfig(), self.home_tip_m)
-        self.sensor = SimForceSensor(cfg.noise_n, rng.uniform(-cfg.bias_max_n, cfg.bias_max_n, 3), rng)
+        bias_n = rng.uniform(-cfg.bias_max_n, cfg.bias_max_n, 3)
+        noise_rng = rng if cfg.noise_draw == 0 else np.random.default_rng([seed, 17, cfg.noise_draw])
+        self.sensor = SimForceSensor(cfg.noise_n, bias_n, noise_rng)
         # The seal and the drift draw from a stream of their own, so that the same seed gives the
         # same tissue, tool, offset and noise under either trocar law.
         extra = np.random.default_rng([seed, 15])

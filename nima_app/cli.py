@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nima_app.arg_types import fraction, non_negative, positive, positive_int, positive_list
+from nima_app.arg_types import fraction, non_negative, non_negative_int, positive, positive_int, positive_list
 from nima_app.offline_cli import add_method_options, offline_config, run_with_progress, summarize
 from nima_app.round_trip_flags import retire, retire_one_way, retire_renamed
 
@@ -436,7 +436,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             report, series = run_eval(args.scenario, args.seed, args.round_trips_s, jobs=args.jobs, keep_series=bool(args.plots),
                                       progress=progress, noise_n=args.noise_n, jitter_s=args.jitter_s, loss=args.loss,
                                       extractor=args.extractor, tfe_model=args.tfe_model, trocar_law=args.trocar,
-                                      zeroing=not args.no_zeroing)
+                                      zeroing=not args.no_zeroing, noise_draw=args.noise_draw)
     except ValueError as exc:
         print(f"nima eval: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -498,6 +498,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", help="write forces.png, error_histograms.png and orders.png into this folder")
     p.add_argument("--noise-n", type=non_negative, default=0.03,
                    help="sensor noise SD per axis [N] (default 0.03, a Bota SensONE-class sensor)")
+    p.add_argument("--noise-draw", type=non_negative_int, default=0, metavar="K",
+                   help="run the rig of --seed under another draw of the sensor's noise (default 0: the rig's own); "
+                        "one draw's figures carry its luck, so compare extractors or settings on the mean of several")
     p.add_argument("--jitter-s", type=non_negative, default=0.0, help="extra delay per message, uniform in [0, J] [s] (default 0)")
     p.add_argument("--loss", type=fraction, default=0.0, help="share of messages lost on each link (default 0)")
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2)")
@@ -579,7 +582,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Trains the temporal TFE (the current sample, a 40 ms history and hysteresis states; "
                                    "four 3 x 64 ReLU networks averaged, one with --quick) and the thesis' TFE (7 inputs: sensor force + quaternion; 11 x 64 ReLU), and "
                                    "fits the physics baseline, each on the block split and on the thesis' per-sample random "
-                                   "split, on the simulated experiment (40 000 samples, half of its segments fine manipulation: "
+                                   "split, on the simulated experiment (80 000 samples, half of its segments fine manipulation: "
                                    "millimetres at a few mm/s, where the seal grips hardest) or a recording; exports them for "
                                    "numpy inference and reports each on its test split, on another path, on a path of the "
                                    "training's kind and without contact.")

@@ -116,10 +116,11 @@ def _report_to_queue(index: int, fraction: float) -> None:
 
 
 def _job(index: int, args: tuple, report=None) -> tuple[dict, dict]:
-    scenario_name, seed, method, round_trip_s, keep, noise_n, jitter_s, loss, extractor, tfe_model, trocar_law, zeroing = args
+    (scenario_name, seed, method, round_trip_s, keep, noise_n, jitter_s, loss, extractor, tfe_model, trocar_law, zeroing,
+     noise_draw) = args
     scenario = SCENARIOS[scenario_name]()
     config = LabConfig(method=method, one_way_s=round_trip_s / 2, jitter_s=jitter_s, loss=loss, seed=seed,
-                       world=replace(WorldConfig(), noise_n=noise_n, trocar_law=trocar_law), extractor=extractor,
+                       world=replace(WorldConfig(), noise_n=noise_n, noise_draw=noise_draw, trocar_law=trocar_law), extractor=extractor,
                        tfe_model=tfe_model, zeroing=ZeroingConfig(enabled=zeroing))
     if report is None and _progress_queue is not None:
         report = partial(_report_to_queue, index)
@@ -157,17 +158,19 @@ def run_eval(scenario: str = "peg-transfer", seed: int = 0, round_trips_s: tuple
              methods: tuple[str, ...] = METHODS, jobs: int = 2, keep_series: bool = False,
              progress: Progress | None = None, noise_n: float | None = None,
              jitter_s: float = 0.0, loss: float = 0.0, extractor: str = "nominal",
-             tfe_model: str | None = None, trocar_law: str = "seal", zeroing: bool = True) -> tuple[dict, dict]:
+             tfe_model: str | None = None, trocar_law: str = "seal", zeroing: bool = True,
+             noise_draw: int = 0) -> tuple[dict, dict]:
     """Every method at every round trip; returns (report, series keyed by (method, round trip)).
     ``trocar_law`` is the world's (``follower.trocar``), ``zeroing`` the follower's offset
-    tracking (``follower.zeroing``)."""
+    tracking (``follower.zeroing``), ``noise_draw`` the draw of the sensor's noise on the rig of
+    ``seed`` (``WorldConfig.noise_draw``; 0: the rig's own)."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
     noise_n = WorldConfig().noise_n if noise_n is None else float(noise_n)
     if extractor == "tfe" and not tfe_model:
         raise ValueError("extractor 'tfe' needs a model: --tfe-model MODEL.npz (from nima train-tfe)")
-    replace(WorldConfig(), trocar_law=trocar_law)  # a bad law fails here, before any run starts
-    work = [(scenario, seed, m, d, keep_series, noise_n, jitter_s, loss, extractor, tfe_model, trocar_law, zeroing)
+    replace(WorldConfig(), trocar_law=trocar_law, noise_draw=noise_draw)  # bad values fail here, before any run starts
+    work = [(scenario, seed, m, d, keep_series, noise_n, jitter_s, loss, extractor, tfe_model, trocar_law, zeroing, noise_draw)
             for d in round_trips_s for m in methods]
     results: list[dict] = [None] * len(work)  # type: ignore[list-item]
     series: dict = {}
@@ -198,6 +201,7 @@ def run_eval(scenario: str = "peg-transfer", seed: int = 0, round_trips_s: tuple
         "scenario": scenario,
         "seed": seed,
         "noise_n": noise_n,
+        "noise_draw": noise_draw,
         "noise_floor_mae_n": noise_n * math.sqrt(8.0 / math.pi),
         "round_trips_s": list(round_trips_s),
         "link": {"each_direction": "half the round trip", "jitter_s": jitter_s, "loss": loss},
@@ -222,7 +226,8 @@ def format_table(report: dict) -> str:
     extractor = report.get("extractor", "nominal")
     if extractor == "tfe":
         extractor = f"tfe {report.get('tfe_model')}"
-    lines = [f"scenario {report['scenario']}, seed {report['seed']}; MAE of |rendered − reference| [N] per phase "
+    draw = report.get("noise_draw", 0)
+    lines = [f"scenario {report['scenario']}, seed {report['seed']}{f', noise draw {draw}' if draw else ''}; MAE of |rendered − reference| [N] per phase "
              f"(sensor noise floor {report['noise_floor_mae_n']:.3f} N)",
              f"tip force: {extractor}; trocar: {report.get('trocar', 'seal')}; zeroing "
              f"{'— (an oracle)' if extractor in ORACLES else 'on' if report.get('zeroing', True) else 'off'}",

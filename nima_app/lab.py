@@ -101,10 +101,10 @@ class _TrueTipForce:
 
     tared = True
 
-    def __init__(self, world: SurgicalWorld, noise_n: float = 0.0, seed: int = 0) -> None:
+    def __init__(self, world: SurgicalWorld, noise_n: float = 0.0, seed: int = 0, draw: int = 0) -> None:
         self.world = world
         self.noise_n = noise_n
-        self._rng = np.random.default_rng([seed, 16])
+        self._rng = np.random.default_rng([seed, 16] if draw == 0 else [seed, 16, draw])
 
     def add_tare_sample(self, raw_n, quat_wxyz) -> None:
         pass
@@ -122,7 +122,7 @@ def _extractor(config: LabConfig, world: SurgicalWorld):
     if config.extractor == "true":
         return _TrueTipForce(world)
     if config.extractor == "true+noise":
-        return _TrueTipForce(world, config.world.noise_n, config.seed)
+        return _TrueTipForce(world, config.world.noise_n, config.seed, config.world.noise_draw)
     if config.extractor == "nominal":
         extractor = NominalCompensation(config.world.tool_mass_kg, config.world.trocar)
     elif config.extractor == "tfe":

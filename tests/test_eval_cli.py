@@ -96,6 +96,28 @@ def test_eval_json_matches_the_schema(eval_run) -> None:
         assert by[method]["phases"]["released"]["mae_n"] < 0.05 < 1.0 < by["dfr"]["phases"]["released"]["mae_n"]
 
 
+def test_eval_runs_the_same_rig_under_another_noise_draw(eval_run, tmp_path) -> None:
+    proc0, json0, _ = eval_run
+    assert proc0.returncode == 0, proc0.stderr
+    json1 = tmp_path / "draw1.json"
+    proc = _nima("eval", "--round-trips-s", "0", "--noise-draw", "1", "--json", str(json1))
+    assert proc.returncode == 0, proc.stderr
+    assert "scenario peg-transfer, seed 0, noise draw 1;" in proc.stdout
+    assert "noise draw" not in proc0.stdout
+    r0, r1 = json.loads(json0.read_text()), json.loads(Path(json1).read_text())
+    assert (r0["noise_draw"], r1["noise_draw"]) == (0, 1)
+    for a, b in zip(r0["results"], r1["results"]):
+        assert a["method"] == b["method"]
+        # Other noise: other errors, of the same size (one rig, one scenario).
+        ea, eb = a["phases_vs_true"]["contact"]["mae_n"], b["phases_vs_true"]["contact"]["mae_n"]
+        assert ea != eb and 0.5 < eb / ea < 2.0
+
+
+def test_eval_rejects_a_negative_noise_draw() -> None:
+    proc = _nima("eval", "--noise-draw", "-1", timeout=60)
+    assert proc.returncode == 2 and "--noise-draw" in proc.stderr
+
+
 def test_eval_keeps_stdout_for_results_and_tells_progress_on_stderr(eval_run) -> None:
     proc, _, _ = eval_run
     assert "runs done" not in proc.stdout

@@ -197,8 +197,8 @@ def test_nominal_compensation_refuses_to_extract_before_tare() -> None:
 # --------------------------------------------------------------------------- determinism
 
 
-def _readings(seed: int, n: int = 1500) -> np.ndarray:
-    world = SurgicalWorld(WorldConfig(), seed=seed)
+def _readings(seed: int, n: int = 1500, noise_draw: int = 0, noise_free: bool = False) -> np.ndarray:
+    world = SurgicalWorld(WorldConfig(noise_draw=noise_draw), seed=seed)
     home = world.home_tip_m
     out = []
     for k in range(n):
@@ -209,7 +209,7 @@ def _readings(seed: int, n: int = 1500) -> np.ndarray:
         world.grasped = 600 <= k < 1200
         world.step()
         raw, _ = world.read_sensor()
-        out.append(raw)
+        out.append(world.load_on_sensor_n() if noise_free else raw)
     return np.array(out)
 
 
@@ -221,6 +221,27 @@ def test_same_seed_same_readings_different_seed_different() -> None:
     wa, wc = SurgicalWorld(WorldConfig(), seed=3), SurgicalWorld(WorldConfig(), seed=4)
     assert not np.allclose(wa.sensor.bias_n, wc.sensor.bias_n)
     assert np.array_equal(wa.sensor.bias_n, SurgicalWorld(WorldConfig(), seed=3).sensor.bias_n)
+
+
+def test_another_noise_draw_changes_only_the_noise_of_the_same_rig() -> None:
+    own, again = _readings(3), _readings(3, noise_draw=0)
+    assert np.array_equal(own, again)  # draw 0 is the rig's own stream
+    d1, d2 = _readings(3, noise_draw=1), _readings(3, noise_draw=2)
+    assert not np.allclose(own, d1) and not np.allclose(d1, d2)
+    # The same rig: the same offset, and the same load on the sensor sample by sample.
+    worlds = [SurgicalWorld(WorldConfig(noise_draw=k), seed=3) for k in (0, 1)]
+    assert np.array_equal(worlds[0].sensor.bias_n, worlds[1].sensor.bias_n)
+    assert np.array_equal(_readings(3, noise_free=True), _readings(3, noise_draw=1, noise_free=True))
+    # What differs is noise of the sensor's SD, with no offset between the draws.
+    diff = (d1 - own).ravel()
+    assert abs(diff.mean()) < 0.004
+    assert np.std(diff) == pytest.approx(np.sqrt(2) * WorldConfig().noise_n, rel=0.05)
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "2"])
+def test_world_config_rejects_a_noise_draw_that_is_not_a_whole_number(bad) -> None:
+    with pytest.raises(ValueError, match="noise_draw"):
+        WorldConfig(noise_draw=bad)
 
 
 # --------------------------------------------------------------------------- the arm
