@@ -1,6 +1,6 @@
 """``nima train-tfe``: train the tip-force extractors and report every one on the same data.
 
-Data: the simulated experiment (2) of §3.3.4 (40 000 samples; ``--quick``: 5 000 and at most
+Data: the simulated experiment (2) of §3.3.4 (80 000 samples; ``--quick``: 5 000 and at most
 40 epochs), half of its segments fine manipulation (``FINE_SHARE``), or a real recording
 (``--data``, layout in ``follower/tfe/dataset.py``).
 
@@ -42,8 +42,8 @@ TEMPORAL_MEMBERS = 4
 trained alike err alike only in part: end to end in the lab (NIMA+memory, no delay) one rig's
 TFE of two networks gave 0.077 N, and of four 0.063 N."""
 EXTRACTORS = ("temporal", "thesis", "physics")
-SAMPLES, QUICK_SAMPLES = 40_000, 5_000
-"""The simulated experiment's samples (2 kHz / 16: 320 s of motion), and with ``--quick``."""
+SAMPLES, QUICK_SAMPLES = 80_000, 5_000
+"""The simulated experiment's samples (2 kHz / 16: 640 s of motion), and with ``--quick``."""
 FINE_SHARE = 0.5
 """The simulated experiment's share of fine-manipulation segments (``dataset.simulate``): without
 them the seal's breakaway range is visited only as segments start and stop, and the temporal
