@@ -29,6 +29,7 @@ import numpy as np
 from nima_app.arg_types import fraction, non_negative, non_negative_int, positive, positive_int, positive_list
 from nima_app.offline_cli import add_method_options, offline_config, run_with_progress, summarize
 from nima_app.round_trip_flags import retire, retire_one_way, retire_renamed
+from shared.pool import available_cpus
 
 EXIT_BAD_INPUT = 2
 EXIT_DEVICE_MISSING = 1
@@ -364,7 +365,7 @@ def cmd_train_tfe(args: argparse.Namespace) -> int:
 
     widths_m = tuple(v * 1e-6 for v in args.play_widths_um) if args.play_widths_um else None
     return run_train_tfe(args.out, args.json, args.data, args.quick, args.seed, args.with_velocity, args.split_block,
-                         args.rate_hz, widths_m)
+                         args.rate_hz, widths_m, args.jobs)
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
@@ -602,6 +603,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--play-widths-um", type=positive_list, metavar="LIST",
                    help="the temporal TFE's play operators on the tip's displacement, their widths [µm] (default "
                         f"{_play_widths_um()}); on an arm, keep the smallest above the noise of its tip position")
+    p.add_argument("--jobs", type=positive_int, default=None, metavar="N",
+                   help="networks trained at once, one process each (default: every core this process may use, "
+                        f"here {available_cpus()}); each network of an ensemble is seeded on its own, so the "
+                        "models do not depend on it")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_train_tfe)
 

@@ -18,18 +18,14 @@ stays below 0.05 N; ``settled`` is False, and the time a lower bound, when it ne
 the world's noise-free tip force, MAE per axis at the sensor's rate. Every feedback method feeds
 on that estimate, so it tells how much of a method's error the extractor brought in.
 
-Runs go to a pool of processes; each reports how far it has simulated through a queue, so a
+Runs go to a pool of processes (``shared.pool``); each reports how far it has simulated, so a
 ``progress`` object sees the runs advance, not only finish.
 """
 
 from __future__ import annotations
 
 import math
-import multiprocessing
-import queue
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import replace
-from functools import partial
 from pathlib import Path
 from typing import Protocol
 
@@ -38,6 +34,7 @@ import numpy as np
 from follower.world import WorldConfig
 from follower.zeroing import ZeroingConfig
 from nima_app.lab import LabConfig, LabRun, run_lab
+from shared.pool import run_jobs
 from nima_app.metrics import axis_mae, error_stats, first_touch_unknown, kickback, kickback_ms_text, phase_stats
 from nima_app.scenario import PHASES, SCENARIOS
 
@@ -102,28 +99,14 @@ def summarize_run(run: LabRun, scenario, round_trip_s: float) -> dict:
     }
 
 
-_progress_queue = None
-"""In a pool worker: where its runs report (run index, fraction simulated)."""
-
-
-def _init_worker(progress_queue) -> None:
-    global _progress_queue
-    _progress_queue = progress_queue
-
-
-def _report_to_queue(index: int, fraction: float) -> None:
-    _progress_queue.put((index, fraction))
-
-
 def _job(index: int, args: tuple, report=None) -> tuple[dict, dict]:
+    """One run of ``run_eval``'s work list; ``report(fraction)`` hears how far it has simulated."""
     (scenario_name, seed, method, round_trip_s, keep, noise_n, jitter_s, loss, extractor, tfe_model, trocar_law, zeroing,
      noise_draw) = args
     scenario = SCENARIOS[scenario_name]()
     config = LabConfig(method=method, one_way_s=round_trip_s / 2, jitter_s=jitter_s, loss=loss, seed=seed,
                        world=replace(WorldConfig(), noise_n=noise_n, noise_draw=noise_draw, trocar_law=trocar_law), extractor=extractor,
                        tfe_model=tfe_model, zeroing=ZeroingConfig(enabled=zeroing))
-    if report is None and _progress_queue is not None:
-        report = partial(_report_to_queue, index)
     run = run_lab(config, scenario, progress=report)
     series = {}
     if keep:
@@ -175,28 +158,12 @@ def run_eval(scenario: str = "peg-transfer", seed: int = 0, round_trips_s: tuple
     results: list[dict] = [None] * len(work)  # type: ignore[list-item]
     series: dict = {}
     tally = _Tally(len(work), progress)
-    if jobs > 1:
-        context = multiprocessing.get_context()
-        reports = context.Queue()
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_init_worker, initargs=(reports,)) as pool:
-            index = {pool.submit(_job, i, w): i for i, w in enumerate(work)}
-            pending = set(index)
-            while pending:
-                done, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
-                while True:
-                    try:
-                        tally.reached(*reports.get_nowait())
-                    except queue.Empty:
-                        break
-                for fut in done:
-                    i = index[fut]
-                    results[i], series[(work[i][2], work[i][3])] = fut.result()
-                    tally.finished(i, results[i])
-        reports.close()
-    else:
-        for i, w in enumerate(work):
-            results[i], series[(w[2], w[3])] = _job(i, w, report=lambda fraction, i=i: tally.reached(i, fraction))
-            tally.finished(i, results[i])
+
+    def finished(i: int, result: tuple[dict, dict]) -> None:
+        results[i], series[(work[i][2], work[i][3])] = result
+        tally.finished(i, results[i])
+
+    run_jobs(_job, work, jobs, on_report=tally.reached, on_result=finished)
     report = {
         "scenario": scenario,
         "seed": seed,

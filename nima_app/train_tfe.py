@@ -31,10 +31,13 @@ training curves) and ``<out>.paths.png`` (the tip force on the new path, truth a
 from __future__ import annotations
 
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from shared.pool import available_cpus
 
 SPLITS = ("block", "random")
 TEMPORAL_MEMBERS = 4
@@ -93,18 +96,22 @@ def _subset(data: _Inputs, rows: np.ndarray) -> _Inputs:
 
 def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None = None, quick: bool = False,
                   seed: int = 0, with_velocity: bool = False, split_block: int = 100, rate_hz: float = 2000.0,
-                  play_widths_m: tuple[float, ...] | None = None) -> int:
-    from tqdm import tqdm
-
+                  play_widths_m: tuple[float, ...] | None = None, jobs: int | None = None) -> int:
+    """``jobs``: networks trained at once, one process each (None: every core this process may
+    use); the results do not depend on it."""
     from follower.tfe.baseline import PhysicsBaseline
     from follower.tfe.dataset import load_csv, simulate
     from follower.tfe.features import HistorySpec
     from follower.tfe.inference import NumpyTFE, save_model
-    from follower.tfe.network import TFEConfig, plot_loss_curve, split_indices, train
+    from follower.tfe.network import TFEConfig, TrainTask, plot_loss_curve, split_indices, train_many
 
     def fail(message: str) -> int:
         print(f"nima train-tfe: error: {message}", file=sys.stderr)
         return 2
+
+    jobs = available_cpus() if jobs is None else jobs
+    if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
+        return fail(f"--jobs must be a positive whole number, got {jobs!r}")
 
     out = Path(out_model)
     try:
@@ -141,18 +148,11 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
         shape = dict(hidden_layers=3, linear_skip=True, members=1 if quick else TEMPORAL_MEMBERS) if name == "temporal" else {}
         return TFEConfig(seed=seed, max_epochs=40 if quick else 1000, patience=10 if quick else 30, split_block=block, **shape)
 
-    def fit_network(name: str, split: str, block: int):
-        config = config_for(name, block)
+    def task_for(name: str, block: int) -> TrainTask:
         full = sets["data"]
         x = full.temporal if name == "temporal" else full.thesis
         y = np.einsum("nji,nj->ni", full.rotations, full.y) if name == "temporal" else full.y  # sensor frame
-        with tqdm(total=config.max_epochs * config.members, desc=f"{name}, {split} split", unit="epoch", disable=None,
-                  leave=False) as bar:
-            def progress(epoch: int, train_loss: float, val_loss: float) -> None:
-                bar.update(1)
-                bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
-
-            return train(x, y, config, progress=progress, features=spec if name == "temporal" else None)
+        return TrainTask(x, y, config_for(name, block), spec if name == "temporal" else None)
 
     report: dict = {"samples": len(dataset), "split_block": split_block,
                     "inputs": {"thesis": "force, quaternion" + (", tip velocity" if with_velocity else ""),
@@ -160,23 +160,29 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
                     "extractors": {}}
     saved: dict[str, object] = {}
     curves = {}
-    wall = 0.0
     names = [n for n in EXTRACTORS if n != "temporal" or spec is not None]
     if "physics" in names and not has_velocity:
         names.remove("physics")
-    for split, block in (("block", split_block), ("random", 1)):
+    splits = (("block", split_block), ("random", 1))
+    fits = [(name, split, block) for split, block in splits for name in names if name != "physics"]
+    start = time.perf_counter()
+    trained = dict(zip(((name, split) for name, split, _ in fits),
+                       _train_networks([task_for(name, block) for name, _, block in fits], [f"{n}, {s} split" for n, s, _ in fits],
+                                       jobs, train_many)))
+    report["wall_time_s"] = time.perf_counter() - start
+    report["jobs"] = jobs
+    for split, block in splits:
         for name in names:
             if name == "physics":
                 part = split_indices(len(dataset), TFEConfig().split, seed, block)
                 model = PhysicsBaseline.fit(dataset.x[part.train], dataset.y[part.train], dataset.tip_vel_m_s[part.train])
                 entry = {"mass_kg": model.mass_kg}
             else:
-                result = fit_network(name, split, block)
-                wall += result.wall_time_s
+                result = trained[(name, split)]
                 part = result.split
                 model = NumpyTFE(result.params)
                 entry = {"epochs": int(result.epochs_run), "best_epoch": int(result.best_epoch),
-                         "wall_time_s": float(result.wall_time_s)}
+                         "train_time_s": float(result.train_time_s)}
                 if len(result.member_epochs) > 1:
                     entry["member_epochs"] = [int(e) for e in result.member_epochs]
                 if split == "block":
@@ -189,7 +195,6 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
             report["extractors"].setdefault(name, {})[split] = entry
             if split == "block":
                 saved[name] = model
-    report["wall_time_s"] = wall
 
     main = "temporal" if "temporal" in saved else "thesis"
     paths = {main: out, **{n: out.with_suffix(f".{n}.npz") for n in saved if n != main}}
@@ -223,6 +228,25 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     return 0
 
 
+def _train_networks(tasks: list, labels: list[str], jobs: int, train_many) -> list:
+    """``train_many`` with a progress bar per network: epochs run by all its members, against
+    their most (early stopping ends most members well before)."""
+    from tqdm import tqdm
+
+    bars = [tqdm(total=t.config.max_epochs * t.config.members, desc=label, unit="epoch", disable=None, leave=False,
+                 position=i) for i, (t, label) in enumerate(zip(tasks, labels))]
+
+    def progress(task: int, member: int, epoch: int, train_loss: float, val_loss: float) -> None:
+        bars[task].update(1)
+        bars[task].set_postfix(member=member + 1, train=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
+
+    try:
+        return train_many(tasks, workers=jobs, progress=progress)
+    finally:
+        for bar in reversed(bars):
+            bar.close()
+
+
 def _print_report(report: dict) -> None:
     fmt = lambda v: "/".join(f"{x:.3f}" for x in v)  # noqa: E731
     print(f"TFE: {report['samples']} samples; MAE per axis x/y/z [N]; block split of {report['split_block']} samples, "
@@ -235,6 +259,10 @@ def _print_report(report: dict) -> None:
             epochs = entry.get("member_epochs", [entry["epochs"]] if "epochs" in entry else [])
             extra = f"  ({' + '.join(str(e) for e in epochs)} epochs)" if epochs else ""
             print(f"  {name:<10} {split:<7} " + " ".join(f"{c:>17}" for c in cells) + extra)
+    if "jobs" in report:
+        one_core = sum(e.get("train_time_s", 0.0) for splits in report["extractors"].values() for e in splits.values())
+        print(f"  networks trained in {report['wall_time_s'] / 60:.1f} min on {report['jobs']} "
+              f"process{'es' if report['jobs'] > 1 else ''} ({one_core / 60:.1f} min of training, one core each)")
 
 
 def _plot_new_path(path: Path, data: _Inputs, models: dict) -> None:

@@ -160,7 +160,7 @@ def test_training_learns_the_synthetic_problem(trained) -> None:
         assert np.array_equal(np.sort(part).reshape(-1, 100) % 100, np.tile(np.arange(100), (len(part) // 100, 1)))
     mae = np.abs(NumpyTFE(result.params).predict(x[split.test]) - y[split.test]).mean()
     assert mae < 2.5 * NOISE_MAE, f"test MAE {mae:.3f} N against a noise MAE of {NOISE_MAE:.3f} N"
-    assert result.wall_time_s > 0 and result.params.config["hidden_layers"] == 3
+    assert result.train_time_s > 0 and result.params.config["hidden_layers"] == 3
 
 
 def test_split_blocks_keep_neighbours_together(net) -> None:
@@ -210,6 +210,28 @@ def test_training_is_deterministic(net) -> None:
     np.testing.assert_array_equal(a.split.test, b.split.test)
     c = net.train(x, y, net.TFEConfig(hidden_layers=2, hidden_units=32, max_epochs=8, seed=6))
     assert not np.array_equal(a.history.val, c.history.val)
+
+
+def test_training_on_several_processes_gives_the_same_networks(net) -> None:
+    """Members and networks trained two at a time in worker processes (spawned, one torch thread
+    each) come out bit for bit as when trained one after the other here, with every epoch of
+    every member reported to this process."""
+    x, y = _problem(n=800)
+    tasks = [net.TrainTask(x, y, net.TFEConfig(hidden_layers=2, hidden_units=16, max_epochs=5, seed=5, linear_skip=True,
+                                               members=3)),
+             net.TrainTask(x[:, :7], y, net.TFEConfig(hidden_layers=3, hidden_units=8, max_epochs=4, seed=2))]
+    seen: dict[int, list] = {1: [], 2: []}
+    here = net.train_many(tasks, workers=1, progress=lambda *a: seen[1].append(a))
+    there = net.train_many(tasks, workers=2, progress=lambda *a: seen[2].append(a))
+    for a, b in zip(here, there):
+        for wa, wb in zip(a.params.weights + a.params.biases + (a.params.skip,), b.params.weights + b.params.biases + (b.params.skip,)):
+            np.testing.assert_array_equal(wa, wb)
+        np.testing.assert_array_equal(a.history.val, b.history.val)
+        assert a.member_epochs == b.member_epochs and b.train_time_s > 0
+    assert sorted(seen[2]) == sorted(seen[1]) and len(seen[1]) == 3 * 5 + 4
+    assert {(t, m) for t, m, *_ in seen[2]} == {(0, 0), (0, 1), (0, 2), (1, 0)}
+    single = net.train(x, y, tasks[0].config, workers=2)
+    np.testing.assert_array_equal(single.params.weights[1], here[0].params.weights[1])
 
 
 def test_an_ensemble_is_its_members_mean_in_one_network(net) -> None:

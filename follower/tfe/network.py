@@ -107,7 +107,8 @@ class TrainResult:
     split: Split
     epochs_run: int
     best_epoch: int
-    wall_time_s: float
+    train_time_s: float
+    """The members' training time summed, each on one core [s]."""
     member_epochs: tuple[int, ...] = ()
     """Epochs each member ran (``history``, ``epochs_run`` and ``best_epoch`` are the first's)."""
 
@@ -234,61 +235,123 @@ class _TorchState:
         torch.use_deterministic_algorithms(self._det, warn_only=self._warn)
 
 
-def train(x: np.ndarray, y: np.ndarray, config: TFEConfig = TFEConfig(),
-          progress: Callable[[int, float, float], None] | None = None, features: HistorySpec | None = None) -> TrainResult:
-    """Train the TFE on x (n, 7) = [F_robot, q] → y (n, 3) = F_tip, or, with ``features`` (a
-    ``HistorySpec``), on its feature vectors x (n, features.width) (``follower.tfe.features``).
+@dataclass(frozen=True)
+class TrainTask:
+    """One network (or ensemble) to fit: ``train``'s arguments."""
 
-    ``progress(epoch, train_loss, val_loss)`` is called after every epoch (1-based) of every
-    member in turn. The same data and seed give the same history and weights."""
-    x, y = _check_data(x, y, features.width if features is not None else None)
-    start = time.perf_counter()
+    x: np.ndarray
+    y: np.ndarray
+    config: TFEConfig = TFEConfig()
+    features: HistorySpec | None = None
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """A task's data as every member trains on it: normalised with the training split's statistics."""
+
+    xn: np.ndarray
+    yn: np.ndarray
+    split: Split
+    x_mean: np.ndarray
+    x_std: np.ndarray
+    y_mean: np.ndarray
+    y_std: np.ndarray
+
+
+def _prepare(task: TrainTask) -> _Prepared:
+    x, y = _check_data(task.x, task.y, task.features.width if task.features is not None else None)
+    config = task.config
     split = split_indices(len(x), config.split, config.seed, config.split_block)
     x_mean, y_mean = x[split.train].mean(axis=0), y[split.train].mean(axis=0)
     x_std = np.maximum(x[split.train].std(axis=0), STD_FLOOR)
     y_std = np.maximum(y[split.train].std(axis=0), STD_FLOOR)
-    as_t = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
-    xn, yn = as_t((x - x_mean) / x_std), as_t((y - y_mean) / y_std)
-    x_tr, y_tr = xn[split.train], yn[split.train]
-    x_va, y_va = xn[split.val], yn[split.val]
+    return _Prepared((x - x_mean) / x_std, (y - y_mean) / y_std, split, x_mean, x_std, y_mean, y_std)
 
-    members = []
+
+def train(x: np.ndarray, y: np.ndarray, config: TFEConfig = TFEConfig(),
+          progress: Callable[[int, float, float], None] | None = None, features: HistorySpec | None = None,
+          workers: int = 1) -> TrainResult:
+    """Train the TFE on x (n, 7) = [F_robot, q] → y (n, 3) = F_tip, or, with ``features`` (a
+    ``HistorySpec``), on its feature vectors x (n, features.width) (``follower.tfe.features``).
+
+    ``progress(epoch, train_loss, val_loss)`` is called after every epoch (1-based) of every
+    member. The same data and seed give the same history and weights, on any number of
+    ``workers`` (processes, one member each at a time)."""
+    report = None if progress is None else (lambda task, member, epoch, tr, va: progress(epoch, tr, va))
+    return train_many([TrainTask(x, y, config, features)], workers=workers, progress=report)[0]
+
+
+def train_many(tasks: list[TrainTask], workers: int = 1,
+               progress: Callable[[int, int, int, float, float], None] | None = None) -> list[TrainResult]:
+    """Train several networks, their members spread over ``workers`` processes (``shared.pool``;
+    each member is seeded on its own, so the weights do not depend on who trains it or when).
+
+    ``progress(task, member, epoch, train_loss, val_loss)`` is called after every epoch of every
+    member, in this process. A result's ``train_time_s`` is its members' training time summed
+    (each on one core), not the time it took here."""
+    from shared.pool import run_jobs
+
+    prepared = [_prepare(t) for t in tasks]
+    jobs = [(t, k) for t, task in enumerate(tasks) for k in range(task.config.members)]
+    items = [(prepared[t], tasks[t].config, tasks[t].config.seed + MEMBER_SEED_STEP * k) for t, k in jobs]
+    on_report = None if progress is None else (lambda j, epoch, tr, va: progress(*jobs[j], epoch, tr, va))
+    outcomes = run_jobs(_member_job, items, workers, on_report=on_report, start_method="spawn")
+    results = []
+    for t, (task, prep) in enumerate(zip(tasks, prepared)):
+        mine = [outcomes[j] for j, (owner, _) in enumerate(jobs) if owner == t]
+        modules = [TFEModule(_rebuilt(task.config, prep.xn.shape[1], state), prep.x_mean, prep.x_std, prep.y_mean,
+                             prep.y_std).eval() for state, _, _, _, _ in mine]
+        _, history, best_epoch, epochs_run, _ = mine[0]
+        if len(modules) == 1:
+            model, params = modules[0], export_params(modules[0], task.config, task.features)
+        else:
+            model = EnsembleMean(modules).eval()
+            params = ensemble_params([export_params(m, task.config, task.features) for m in modules])
+        results.append(TrainResult(params=params, model=model, history=history, split=prep.split, epochs_run=epochs_run,
+                                   best_epoch=best_epoch, train_time_s=sum(m[4] for m in mine),
+                                   member_epochs=tuple(m[3] for m in mine)))
+    return results
+
+
+def _member_job(index: int, item: tuple, report: Callable[..., None]) -> tuple:
+    """``shared.pool`` job: one member, trained with one deterministic torch thread. Returns its
+    best weights as numpy arrays (nothing of torch crosses between processes), its loss history,
+    best epoch, epochs run and training time [s]."""
+    prepared, config, seed = item
+    start = time.perf_counter()
     with _TorchState(threads=1):
-        for k in range(config.members):
-            members.append(_train_member(x, y, x_tr, y_tr, x_va, y_va, split, x_mean, x_std, y_mean, y_std, config,
-                                         config.seed + MEMBER_SEED_STEP * k, progress))
-    modules = [TFEModule(mlp, x_mean, x_std, y_mean, y_std).eval() for mlp, _, _, _ in members]
-    _, history, best_epoch, epochs_run = members[0]
-    if len(modules) == 1:
-        model, params = modules[0], export_params(modules[0], config, features)
-    else:
-        model = EnsembleMean(modules).eval()
-        params = ensemble_params([export_params(m, config, features) for m in modules])
-    return TrainResult(
-        params=params,
-        model=model,
-        history=history,
-        split=split,
-        epochs_run=epochs_run,
-        best_epoch=best_epoch,
-        wall_time_s=time.perf_counter() - start,
-        member_epochs=tuple(m[3] for m in members),
-    )
+        mlp, history, best_epoch, epochs_run = _train_member(prepared, config, seed, report)
+    state = {k: v.detach().cpu().numpy().copy() for k, v in mlp.state_dict().items()}
+    return state, history, best_epoch, epochs_run, time.perf_counter() - start
 
 
-def _train_member(x, y, x_tr, y_tr, x_va, y_va, split: Split, x_mean, x_std, y_mean, y_std, config: TFEConfig,
-                  seed: int, progress: Callable[[int, float, float], None] | None):
+def _rebuilt(config: TFEConfig, n_inputs: int, state: dict) -> nn.Module:
+    """A member's network with the weights ``_member_job`` returned."""
+    with torch.random.fork_rng(devices=[]):  # the starting weights are overwritten: leave torch's RNG alone
+        mlp = build_mlp(config, n_inputs)
+        if config.linear_skip:
+            mlp = SkipMLP(mlp, nn.Linear(n_inputs, N_OUTPUTS, bias=False))
+    mlp.load_state_dict({k: torch.as_tensor(v) for k, v in state.items()})
+    return mlp.eval()
+
+
+def _train_member(prepared: _Prepared, config: TFEConfig, seed: int, progress: Callable[[int, float, float], None] | None):
     """One network from ``seed``'s starting weights and batch order: (torch MLP with the best
     epoch's weights, its loss history, the best epoch, the epochs run)."""
+    split = prepared.split
+    as_t = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    x_tr, y_tr = as_t(prepared.xn[split.train]), as_t(prepared.yn[split.train])
+    x_va, y_va = as_t(prepared.xn[split.val]), as_t(prepared.yn[split.val])
+    n_inputs = prepared.xn.shape[1]
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    mlp = build_mlp(config, x.shape[1])
+    mlp = build_mlp(config, n_inputs)
     if config.linear_skip:
         # Start from the least-squares linear map (the last layer at zero), so that the
         # network begins where a linear model ends and learns what is left.
-        skip = nn.Linear(x.shape[1], N_OUTPUTS, bias=False)
-        a = np.hstack([(x[split.train] - x_mean) / x_std, np.ones((len(split.train), 1))])
-        coef, *_ = np.linalg.lstsq(a, (y[split.train] - y_mean) / y_std, rcond=None)
+        skip = nn.Linear(n_inputs, N_OUTPUTS, bias=False)
+        a = np.hstack([prepared.xn[split.train], np.ones((len(split.train), 1))])
+        coef, *_ = np.linalg.lstsq(a, prepared.yn[split.train], rcond=None)
         with torch.no_grad():
             skip.weight.copy_(torch.as_tensor(coef[:-1].T, dtype=torch.float32))
             out_layer = mlp[-1]
