@@ -170,7 +170,7 @@ class WorldConfig:
     as always); any other draws it from a stream of its own, so that one rig (its tissue, trocar,
     tool and offset) can be run again under other noise. A result of one draw carries that
     draw's luck: end to end, NIMA+memory's contact error with the temporal TFE on the rig of
-    seed 1 spans 0.055–0.069 N over draws 0–7."""
+    seed 1 spans 0.046–0.053 N over draws 0–7."""
     bias_max_n: float = 2.0
     offset_drift_n: float = 0.0
     """The sensor's offset drifts by up to ± this [N] per axis, as a strain gauge warming up:

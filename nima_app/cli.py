@@ -583,7 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Trains the temporal TFE (the current sample, a 40 ms history and hysteresis states; "
                                    "four 3 x 64 ReLU networks averaged, one with --quick) and the thesis' TFE (7 inputs: sensor force + quaternion; 11 x 64 ReLU), and "
                                    "fits the physics baseline, each on the block split and on the thesis' per-sample random "
-                                   "split, on the simulated experiment (80 000 samples, half of its segments fine manipulation: "
+                                   "split, on the simulated experiment (160 000 samples, half of its segments fine manipulation: "
                                    "millimetres at a few mm/s, where the seal grips hardest) or a recording; exports them for "
                                    "numpy inference and reports each on its test split, on another path, on a path of the "
                                    "training's kind and without contact.")

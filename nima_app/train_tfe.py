@@ -1,6 +1,6 @@
 """``nima train-tfe``: train the tip-force extractors and report every one on the same data.
 
-Data: the simulated experiment (2) of §3.3.4 (80 000 samples; ``--quick``: 5 000 and at most
+Data: the simulated experiment (2) of §3.3.4 (160 000 samples; ``--quick``: 5 000 and at most
 40 epochs), half of its segments fine manipulation (``FINE_SHARE``), or a real recording
 (``--data``, layout in ``follower/tfe/dataset.py``).
 
@@ -45,8 +45,11 @@ TEMPORAL_MEMBERS = 4
 trained alike err alike only in part: end to end in the lab (NIMA+memory, no delay) one rig's
 TFE of two networks gave 0.077 N, and of four 0.063 N."""
 EXTRACTORS = ("temporal", "thesis", "physics")
-SAMPLES, QUICK_SAMPLES = 80_000, 5_000
-"""The simulated experiment's samples (2 kHz / 16: 640 s of motion), and with ``--quick``."""
+SAMPLES, QUICK_SAMPLES = 160_000, 5_000
+"""The simulated experiment's samples (2 kHz / 16: 1280 s of motion), and with ``--quick``. End to
+end in the lab (NIMA+memory, no delay, the mean of noise draws 0–7 on the rigs of seeds 0, 1 and
+2), the temporal TFE trained on 40 000 samples gave 1.51, 1.80 and 1.54 × the true force's
+contact error, on 80 000 1.44, 1.66 and 1.39 ×, on 160 000 1.34, 1.40 and 1.34 ×."""
 FINE_SHARE = 0.5
 """The simulated experiment's share of fine-manipulation segments (``dataset.simulate``): without
 them the seal's breakaway range is visited only as segments start and stop, and the temporal
@@ -164,7 +167,9 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     if "physics" in names and not has_velocity:
         names.remove("physics")
     splits = (("block", split_block), ("random", 1))
-    fits = [(name, split, block) for split, block in splits for name in names if name != "physics"]
+    # The thesis' deep network on the random split runs longest: started first, it does not keep
+    # one core busy alone at the end.
+    fits = [(name, split, block) for split, block in reversed(splits) for name in reversed(names) if name != "physics"]
     start = time.perf_counter()
     trained = dict(zip(((name, split) for name, split, _ in fits),
                        _train_networks([task_for(name, block) for name, _, block in fits], [f"{n}, {s} split" for n, s, _ in fits],
