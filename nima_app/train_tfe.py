@@ -234,22 +234,11 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
 
 
 def _train_networks(tasks: list, labels: list[str], jobs: int, train_many) -> list:
-    """``train_many`` with a progress bar per network: epochs run by all its members, against
-    their most (early stopping ends most members well before)."""
-    from tqdm import tqdm
+    """``train_many`` with its progress on stderr (``nima_app.train_progress``)."""
+    from nima_app.train_progress import TrainProgress
 
-    bars = [tqdm(total=t.config.max_epochs * t.config.members, desc=label, unit="epoch", disable=None, leave=False,
-                 position=i) for i, (t, label) in enumerate(zip(tasks, labels))]
-
-    def progress(task: int, member: int, epoch: int, train_loss: float, val_loss: float) -> None:
-        bars[task].update(1)
-        bars[task].set_postfix(member=member + 1, train=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
-
-    try:
-        return train_many(tasks, workers=jobs, progress=progress)
-    finally:
-        for bar in reversed(bars):
-            bar.close()
+    with TrainProgress([(label, t.config.members, t.config.max_epochs) for t, label in zip(tasks, labels)], jobs) as shown:
+        return train_many(tasks, workers=jobs, progress=shown.epoch, member_done=shown.member_done)
 
 
 def _print_report(report: dict) -> None:

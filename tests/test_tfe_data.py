@@ -92,6 +92,13 @@ def test_train_tfe_quick_end_to_end(tmp_path) -> None:
     proc = subprocess.run([sys.executable, "-m", "nima_app.cli", "train-tfe", "--quick", "--out", str(model), "--json", str(report),
                            "--play-widths-um", "5,10,20,40,160,640"], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
+    # Not a terminal: a line as the training starts and one as each of the four networks ends.
+    told = [line for line in proc.stderr.splitlines() if line.startswith("nima train-tfe: ")]
+    assert told[0].startswith("nima train-tfe: 4 networks on ")
+    done = [line for line in told if " done after " in line]
+    assert len(done) == 4 and done[-1].endswith(" min") and "4/4 networks" in done[-1]
+    assert {line.split(": ")[1].split(", network")[0] for line in done} == {
+        f"{name}, {split} split" for name in ("temporal", "thesis") for split in ("block", "random")}
     r = json.loads(report.read_text())
     assert r["samples"] == 5000 and r["model"] == "temporal" and r["split_block"] == 100
     assert set(r["extractors"]) == {"temporal", "thesis", "physics"}

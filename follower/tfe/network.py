@@ -282,20 +282,23 @@ def train(x: np.ndarray, y: np.ndarray, config: TFEConfig = TFEConfig(),
 
 
 def train_many(tasks: list[TrainTask], workers: int = 1,
-               progress: Callable[[int, int, int, float, float], None] | None = None) -> list[TrainResult]:
+               progress: Callable[[int, int, int, float, float], None] | None = None,
+               member_done: Callable[[int, int, int, float], None] | None = None) -> list[TrainResult]:
     """Train several networks, their members spread over ``workers`` processes (``shared.pool``;
     each member is seeded on its own, so the weights do not depend on who trains it or when).
 
     ``progress(task, member, epoch, train_loss, val_loss)`` is called after every epoch of every
-    member, in this process. A result's ``train_time_s`` is its members' training time summed
-    (each on one core), not the time it took here."""
+    member, ``member_done(task, member, epochs_run, train_time_s)`` as each member ends, both in
+    this process. A result's ``train_time_s`` is its members' training time summed (each on one
+    core), not the time it took here."""
     from shared.pool import run_jobs
 
     prepared = [_prepare(t) for t in tasks]
     jobs = [(t, k) for t, task in enumerate(tasks) for k in range(task.config.members)]
     items = [(prepared[t], tasks[t].config, tasks[t].config.seed + MEMBER_SEED_STEP * k) for t, k in jobs]
     on_report = None if progress is None else (lambda j, epoch, tr, va: progress(*jobs[j], epoch, tr, va))
-    outcomes = run_jobs(_member_job, items, workers, on_report=on_report, start_method="spawn")
+    on_result = None if member_done is None else (lambda j, out: member_done(*jobs[j], out[3], out[4]))
+    outcomes = run_jobs(_member_job, items, workers, on_report=on_report, on_result=on_result, start_method="spawn")
     results = []
     for t, (task, prep) in enumerate(zip(tasks, prepared)):
         mine = [outcomes[j] for j, (owner, _) in enumerate(jobs) if owner == t]
