@@ -34,9 +34,9 @@ import numpy as np
 from follower.world import WorldConfig
 from follower.zeroing import ZeroingConfig
 from nima_app.lab import LabConfig, LabRun, run_lab
-from shared.pool import run_jobs
 from nima_app.metrics import axis_mae, error_stats, first_touch_unknown, kickback, kickback_ms_text, phase_stats
 from nima_app.scenario import PHASES, SCENARIOS
+from shared.pool import run_jobs
 
 METHODS = ("nima", "memory", "nima+memory", "ima", "dfr")
 """The thesis' window (nima), the long-memory law alone and with the window on its residual,
@@ -155,15 +155,10 @@ def run_eval(scenario: str = "peg-transfer", seed: int = 0, round_trips_s: tuple
     replace(WorldConfig(), trocar_law=trocar_law, noise_draw=noise_draw)  # bad values fail here, before any run starts
     work = [(scenario, seed, m, d, keep_series, noise_n, jitter_s, loss, extractor, tfe_model, trocar_law, zeroing, noise_draw)
             for d in round_trips_s for m in methods]
-    results: list[dict] = [None] * len(work)  # type: ignore[list-item]
-    series: dict = {}
     tally = _Tally(len(work), progress)
-
-    def finished(i: int, result: tuple[dict, dict]) -> None:
-        results[i], series[(work[i][2], work[i][3])] = result
-        tally.finished(i, results[i])
-
-    run_jobs(_job, work, jobs, on_report=tally.reached, on_result=finished)
+    outcomes = run_jobs(_job, work, jobs, on_report=tally.reached, on_result=lambda i, out: tally.finished(i, out[0]))
+    results = [summary for summary, _ in outcomes]
+    series = {(w[2], w[3]): kept for w, (_, kept) in zip(work, outcomes)}
     report = {
         "scenario": scenario,
         "seed": seed,
