@@ -18,7 +18,7 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -297,35 +297,44 @@ def train_many(tasks: list[TrainTask], workers: int = 1,
     jobs = [(t, k) for t, task in enumerate(tasks) for k in range(task.config.members)]
     items = [(prepared[t], tasks[t].config, tasks[t].config.seed + MEMBER_SEED_STEP * k) for t, k in jobs]
     on_report = None if progress is None else (lambda j, epoch, tr, va: progress(*jobs[j], epoch, tr, va))
-    on_result = None if member_done is None else (lambda j, out: member_done(*jobs[j], out[3], out[4]))
+    on_result = None if member_done is None else (lambda j, out: member_done(*jobs[j], out.epochs_run, out.train_time_s))
     outcomes = run_jobs(_member_job, items, workers, on_report=on_report, on_result=on_result, start_method="spawn")
     results = []
     for t, (task, prep) in enumerate(zip(tasks, prepared)):
         mine = [outcomes[j] for j, (owner, _) in enumerate(jobs) if owner == t]
-        modules = [TFEModule(_rebuilt(task.config, prep.xn.shape[1], state), prep.x_mean, prep.x_std, prep.y_mean,
-                             prep.y_std).eval() for state, _, _, _, _ in mine]
-        _, history, best_epoch, epochs_run, _ = mine[0]
+        modules = [TFEModule(_rebuilt(task.config, prep.xn.shape[1], m.state), prep.x_mean, prep.x_std, prep.y_mean,
+                             prep.y_std).eval() for m in mine]
         if len(modules) == 1:
             model, params = modules[0], export_params(modules[0], task.config, task.features)
         else:
             model = EnsembleMean(modules).eval()
             params = ensemble_params([export_params(m, task.config, task.features) for m in modules])
-        results.append(TrainResult(params=params, model=model, history=history, split=prep.split, epochs_run=epochs_run,
-                                   best_epoch=best_epoch, train_time_s=sum(m[4] for m in mine),
-                                   member_epochs=tuple(m[3] for m in mine)))
+        results.append(TrainResult(params=params, model=model, history=mine[0].history, split=prep.split,
+                                   epochs_run=mine[0].epochs_run, best_epoch=mine[0].best_epoch,
+                                   train_time_s=sum(m.train_time_s for m in mine),
+                                   member_epochs=tuple(m.epochs_run for m in mine)))
     return results
 
 
-def _member_job(index: int, item: tuple, report: Callable[..., None]) -> tuple:
-    """``shared.pool`` job: one member, trained with one deterministic torch thread. Returns its
-    best weights as numpy arrays (nothing of torch crosses between processes), its loss history,
-    best epoch, epochs run and training time [s]."""
+class _MemberOutcome(NamedTuple):
+    """What a member's job sends back: numpy only, nothing of torch crosses between processes."""
+
+    state: dict
+    """The best epoch's weights, name → array (``state_dict``)."""
+    history: LossHistory
+    best_epoch: int
+    epochs_run: int
+    train_time_s: float
+
+
+def _member_job(index: int, item: tuple, report: Callable[..., None]) -> _MemberOutcome:
+    """``shared.pool`` job: one member, trained with one deterministic torch thread."""
     prepared, config, seed = item
     start = time.perf_counter()
     with _TorchState(threads=1):
         mlp, history, best_epoch, epochs_run = _train_member(prepared, config, seed, report)
     state = {k: v.detach().cpu().numpy().copy() for k, v in mlp.state_dict().items()}
-    return state, history, best_epoch, epochs_run, time.perf_counter() - start
+    return _MemberOutcome(state, history, best_epoch, epochs_run, time.perf_counter() - start)
 
 
 def _rebuilt(config: TFEConfig, n_inputs: int, state: dict) -> nn.Module:
