@@ -94,38 +94,6 @@ services:
       start_period: 20s
 
 # --- TLS variant -----------------------------------------------------------------------
-# Mutual TLS between the peers: certificates from deploy/make-certs.sh in deploy/certs/
-# (ca.crt, follower.crt/.key, leader.crt/.key), zenoh's TLS keys in the JSON5 files. The relay
-# only moves bytes, so TLS runs end to end through it; the leader checks the name it dialled
-# (relay), so the follower's certificate must also name "relay" (or set
-# transport/link/tls/verify_name_on_connect to false in zenoh-leader-tls.json5).
-# To use it, replace the three services' command and volumes with:
-#
-#  follower:
-#    command:
-#      - follower
-#      - --config-file=/etc/nima/nima.toml
-#      - --config=/etc/nima/zenoh-follower-tls.json5
-#      - --listen=tls/0.0.0.0:7447
-#    volumes:
-#      - ./nima.toml:/etc/nima/nima.toml:ro
-#      - ./zenoh-follower-tls.json5:/etc/nima/zenoh-follower-tls.json5:ro
-#      - ./certs:/etc/nima/certs:ro
-#  relay:
-#    command: [relay, --listen=0.0.0.0:7448, --target=follower:7447, "--round-trip-ms=${NIMA_ROUND_TRIP_MS:-0}", "--jitter-ms=${NIMA_JITTER_MS:-0}"]
-#  leader:
-#    command:
-#      - leader
-#      - --config-file=/etc/nima/nima.toml
-#      - --config=/etc/nima/zenoh-leader-tls.json5
-#      - --connect=tls/relay:7448
-#      - --wait-follower-s=60
-#    volumes:
-#      - ./nima.toml:/etc/nima/nima.toml:ro
-#      - ./zenoh-leader-tls.json5:/etc/nima/zenoh-leader-tls.json5:ro
-#      - ./certs:/etc/nima/certs:ro
-#
-# Without the relay, the leader connects straight to the follower: --connect=tls/follower:7447.
-# The same with --cfg instead of a file:
-#   --cfg=transport/link/tls/root_ca_certificate:'"/etc/nima/certs/ca.crt"'
-#   --cfg=transport/link/tls/enable_mtls:true  (and the *_private_key / *_certificate keys)
+# Mutual TLS between the peers, with access rules by certificate: docker-compose.tls.yml, laid
+# over this file:
+#   docker compose -f deploy/docker-compose.yml -f deploy/docker-compose.tls.yml up

@@ -9,14 +9,20 @@ Usage: deploy/make-certs.sh [OPTIONS] [NAME...]
 
 Generates a private certificate authority and, signed by it, a certificate and key for each
 service: "follower" and "leader", plus every NAME given (e.g. monitor). Zenoh peers both
-listen and connect, so every leaf carries extendedKeyUsage serverAuth and clientAuth, and
-subjectAltName DNS:<name>, DNS:localhost, IP:127.0.0.1 plus each --san.
+listen and connect, so every leaf carries extendedKeyUsage serverAuth and clientAuth.
+
+Each leaf names only its own hosts (subjectAltName), so that a peer dialling an address can tell
+the follower's certificate from any other the CA issued: every leaf DNS:<name>; the follower's
+also DNS:localhost and IP:127.0.0.1 (a follower on the same machine as its leader); then each
+--san on the leaf it is given to.
 
 Options:
   --out DIR          output directory (default: deploy/certs next to this script)
-  --san SAN          an extra subjectAltName on every leaf: DNS:host, IP:addr, or a bare
-                     address or host name (classified automatically); repeatable.
-                     Give the address or name the leader connects to, e.g. --san 10.0.0.2
+  --san SAN          an extra subjectAltName on the follower's leaf: the address or host name
+                     the leader connects to (DNS:host, IP:addr, or a bare address or host
+                     name, classified automatically), e.g. --san 10.0.0.2; repeatable
+  --san NAME=SAN     the same on leaf NAME's certificate only, e.g. --san monitor=10.0.0.5 for a
+                     monitor that listens; repeatable
   --leaf-days N      validity of the leaf certificates in days (default 365)
   --ca-days N        validity of the CA in days (default 3650, ten years)
   --use-existing-ca  issue leaves from the CA already in DIR (ca.crt + ca.key), to rotate
@@ -87,9 +93,18 @@ for name in "${names[@]}"; do
 done
 names=("${unique[@]}")
 
-# Every --san is checked before anything is written.
-extra_san=""
-for san in "${sans[@]+"${sans[@]}"}"; do
+# Every --san is checked before anything is written, and goes to one leaf: NAME=SAN to NAME's,
+# a bare SAN to the follower's (the host the leader dials).
+declare -A extra_san=()
+for given in "${sans[@]+"${sans[@]}"}"; do
+    leaf=follower
+    san="$given"
+    if [[ "$given" == *=* ]]; then
+        leaf="${given%%=*}"
+        san="${given#*=}"
+    fi
+    [[ -n "${seen[$leaf]:-}" ]] \
+        || die "--san '$given' is for leaf '$leaf', which is not being issued (issuing: ${names[*]}); write --san NAME=SAN"
     case "$san" in
         DNS:*|IP:*) entry="$san" ;;
         *) if [[ "$san" =~ ^[0-9.]+$ || "$san" == *:* ]]; then entry="IP:$san"; else entry="DNS:$san"; fi ;;
@@ -100,8 +115,14 @@ for san in "${sans[@]+"${sans[@]}"}"; do
                   || die "--san '$san' is not an IPv4 or IPv6 address" ;;
         DNS:*) [[ "$value" =~ ^[A-Za-z0-9*]([A-Za-z0-9.-]*[A-Za-z0-9])?$ ]] || die "--san '$san' is not a host name" ;;
     esac
-    extra_san+=",$entry"
+    extra_san[$leaf]="${extra_san[$leaf]:-},$entry"
 done
+
+own_names() {  # own_names NAME: the subjectAltName list of leaf NAME
+    local list="DNS:$1"
+    [[ "$1" == follower ]] && list+=",DNS:localhost,IP:127.0.0.1"
+    printf '%s' "$list${extra_san[$1]:-}"
+}
 
 ca_key="$out/ca.key"
 ca_crt="$out/ca.crt"
@@ -139,7 +160,7 @@ for name in "${names[@]}"; do
 basicConstraints=critical,CA:FALSE
 keyUsage=critical,digitalSignature
 extendedKeyUsage=serverAuth,clientAuth
-subjectAltName=DNS:$name,DNS:localhost,IP:127.0.0.1$extra_san
+subjectAltName=$(own_names "$name")
 subjectKeyIdentifier=hash
 authorityKeyIdentifier=keyid,issuer
 EOF
@@ -167,7 +188,11 @@ echo "wrote:"
 for f in "${written[@]}"; do
     printf '  %s  %s\n' "$(stat -c '%A' "$f")" "$f"
 done
-echo "leaf subjectAltName: DNS:<name>, DNS:localhost, IP:127.0.0.1${extra_san//,/, }; valid $leaf_days days"
+echo "subjectAltName, valid $leaf_days days:"
+for name in "${names[@]}"; do
+    list="$(own_names "$name")"
+    printf '  %s: %s\n' "$name" "${list//,/, }"
+done
 cat <<EOF
 next:
   - give each machine ca.crt and its own <name>.crt and <name>.key, nothing else;
@@ -175,5 +200,7 @@ next:
   - run, e.g.
       nima follower --listen tls/0.0.0.0:7447 --tls-ca ca.crt --tls-cert follower.crt --tls-key follower.key
       nima leader --connect tls/FOLLOWER-HOST:7447 --tls-ca ca.crt --tls-cert leader.crt --tls-key leader.key
-    where FOLLOWER-HOST is localhost, 127.0.0.1 or a name/address given with --san.
+    where FOLLOWER-HOST is localhost, 127.0.0.1, follower or a name/address given with --san:
+    the leader checks that the certificate it is shown names the host it dialled, and only
+    the follower's does.
 EOF

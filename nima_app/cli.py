@@ -126,18 +126,29 @@ def _stop_on_signals():
     return stop
 
 
+def _trusted_names(args: argparse.Namespace, prog: str) -> dict[str, tuple[str, ...]]:
+    """The certificate names ``prog`` takes as a leader's and as a follower's (``--tls-trust``
+    names the other side of a service; the monitor names both)."""
+    if prog == "follower":
+        return {"leaders": tuple(args.tls_trust)}
+    if prog == "leader":
+        return {"followers": tuple(args.tls_trust)}
+    if prog == "monitor":
+        return {"leaders": tuple(args.tls_trust_leader), "followers": tuple(args.tls_trust_follower)}
+    return {}
+
+
 def _session_or_exit(args: argparse.Namespace, prog: str):
-    """The zenoh session the flags describe. A follower or leader behind TLS also gets the
-    access control of ``shared/acl.py``: only the certificates it trusts command or feed it."""
+    """The zenoh session the flags describe, with ``prog``'s access rules (``shared/acl.py``),
+    which ``shared.transport`` applies whenever TLS is configured, by flag, ``--config`` or
+    ``--cfg``: only the certificates a program trusts command, feed or inform it."""
     from dataclasses import replace
 
     from shared.acl import access_control
     from shared.transport import open_session, options_from_args
 
     try:
-        options = options_from_args(args)
-        if prog in ("follower", "leader") and (options.tls or options.require_tls):
-            options = replace(options, access_control=access_control(prog, tuple(args.tls_trust) or None))
+        options = replace(options_from_args(args), access_control=access_control(prog, **_trusted_names(args, prog)))
         return open_session(options)
     except ValueError as exc:  # a bad endpoint, --cfg or --config, or a listen address taken: named in one line
         print(f"nima {prog}: error: {exc}", file=sys.stderr)
@@ -619,6 +630,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate-hz", type=positive, default=50.0, help="logging rate (default 50)")
     p.add_argument("--duration-s", type=positive, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--stats", help="write the counters (messages received and seq numbers missing per key) to this JSON file")
+    p.add_argument("--tls-trust-leader", metavar="NAME", action="append", default=[],
+                   help="with TLS, a certificate common name whose motion, status and presence are a leader's "
+                        "(default: leader; repeatable)")
+    p.add_argument("--tls-trust-follower", metavar="NAME", action="append", default=[],
+                   help="with TLS, a certificate common name whose models, forces, status and presence are a "
+                        "follower's (default: follower; repeatable)")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_monitor)
 

@@ -90,6 +90,7 @@ class SeqGaps:
         self.not_increasing = 0
         self.first: int | None = None
         self.last: int | None = None
+        self.highest: int | None = None
         self.types: dict[str, int] = {}
         self.gaps_at: list[int] = []
         """Where the first gaps were: the count of samples received before each (at most 10)."""
@@ -104,6 +105,8 @@ class SeqGaps:
         self.types[str(tag)] = self.types.get(str(tag), 0) + 1
         if self.first is None:
             self.first = seq
+        if self.highest is None or seq > self.highest:
+            self.highest = seq
         if self.last is not None:
             step = seq - self.last  # Python ints: a uint64 seq is exact
             if step > 1:
@@ -116,7 +119,7 @@ class SeqGaps:
 
     def summary(self) -> dict:
         return {"received": self.received, "unreadable": self.unreadable, "seq_missing": self.missing,
-                "seq_not_increasing": self.not_increasing, "seq_first": self.first, "seq_last": self.last,
+                "seq_not_increasing": self.not_increasing, "seq_first": self.first, "seq_last": self.last, "seq_highest": self.highest,
                 "types": dict(self.types), "gaps_at": list(self.gaps_at)}
 
 

@@ -7,10 +7,14 @@ services on one machine must not find strangers.
 
 Mutual TLS (``--tls-ca``, ``--tls-cert``, ``--tls-key``, see ``docs/security.md``): every link is
 ``tls/``, both ends present a certificate issued by the private CA, and a peer without one never
-gets a session, so it can neither publish motion nor read forces. Given those flags (or
-``--require-tls`` with TLS set up in a ``--config`` file), the session refuses to open with any
-non-``tls/`` endpoint and zenoh is told to accept and open TLS links only, so one stray
-``tcp/`` listener cannot reopen the door that TLS closes.
+gets a session, so it can neither publish motion nor read forces. A session is **secure** when TLS
+is configured in any way: by those flags, by ``--require-tls``, or by a ``--config`` file or
+``--cfg`` change that names a ``tls/`` or ``quic/`` endpoint or a TLS certificate, key or CA. A
+secure session refuses to open with any non-``tls/`` endpoint, tells zenoh to accept and open TLS
+links only (so one stray ``tcp/`` listener cannot reopen the door that TLS closes), gossips no
+peers' addresses (it links only where it is told to), and applies its program's access rules
+(``shared/acl.py``); without rules it refuses to open, so no way of starting a service leaves a
+TLS link without them.
 """
 
 from __future__ import annotations
@@ -92,7 +96,9 @@ class ZenohOptions:
     tls_key: str | None = None
     """The private key of ``tls_cert`` (PEM)."""
     access_control: dict | None = None
-    """zenoh's ``access_control`` section (``shared/acl.py``), applied with TLS."""
+    """zenoh's ``access_control`` section (``shared/acl.py``), applied when the session is secure
+    (the module's docstring); a secure session without it refuses to open, unless a
+    ``--config`` file brings its own."""
     require_tls: bool = False
     """Refuse to open unless mutual TLS is configured and every endpoint is ``tls/``; implied
     by the three ``tls_*`` files."""
@@ -128,7 +134,23 @@ def options_from_args(args: argparse.Namespace) -> ZenohOptions:
 
 
 def zenoh_config(options: ZenohOptions) -> zenoh.Config:
-    """A ``zenoh.Config`` from the options; a bad ``--cfg`` or TLS setting raises ValueError naming it."""
+    """A ``zenoh.Config`` from the options; a bad ``--cfg`` or TLS setting raises ValueError naming it.
+
+    A session with TLS configured by ``--config`` or ``--cfg`` alone is secure as much as one
+    started with ``--tls-*`` (the module's docstring): the configuration is built again with
+    everything that implies."""
+    if options.tls:
+        return _build(options, "with --tls-*")
+    if options.require_tls:
+        return _build(options, "with --require-tls")
+    conf = _build(options, None)
+    if _configures_tls(conf, options.mode):
+        return _build(options, "with TLS configured")
+    return conf
+
+
+def _build(options: ZenohOptions, secure: str | None) -> zenoh.Config:
+    """The configuration; ``secure``, if given, says how TLS came to be required (for errors)."""
     tls = _tls_section(options) if options.tls else None  # bad files fail before anything else
     for flag, endpoints in (("--connect", options.connect), ("--listen", options.listen)):
         for endpoint in endpoints:
@@ -146,8 +168,8 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
     # on two cores do that); 16 is the largest that works (from 17 on, zenoh 1.10 opens the session
     # but delivers nothing over the link). Before --cfg: overridable.
     conf.insert_json5("transport/link/tx/queue/size/real_time", str(REAL_TIME_QUEUE_BATCHES))
-    require_tls = options.require_tls or options.tls
-    if require_tls:
+    rules = None
+    if secure:
         if not options.listen and _effective(conf, "listen/endpoints", options.mode) == \
                 _effective(zenoh.Config(), "listen/endpoints", options.mode):
             # zenoh's default peer listener is plain TCP on every interface: a TLS service
@@ -155,10 +177,13 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
             conf.insert_json5("listen/endpoints", "[]")
         # zenoh itself then refuses other protocols, also for endpoints learnt from peers.
         conf.insert_json5("transport/link/protocols", '["tls"]')
+        # No gossip: a secure session links only to the endpoints it was given, never to a peer
+        # another one told it of (a monitor listening beside the follower would otherwise get a
+        # link from the leader and hear its motion). Before --cfg: overridable.
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        rules = _access_rules(conf, options)
     if tls is not None:
         conf.insert_json5(TLS_KEY, json.dumps(tls))
-    if options.access_control is not None:
-        conf.insert_json5("access_control", json.dumps(options.access_control))
     for item in options.cfg:
         key, sep, value = item.partition(":")
         if not sep or not key:
@@ -173,9 +198,46 @@ def zenoh_config(options: ZenohOptions) -> zenoh.Config:
     for side in ("listen", "connect"):  # the endpoints a --config file or --cfg gave, too
         for endpoint in _effective(conf, f"{side}/endpoints", options.mode):
             _check_endpoint(_endpoint_label(side, str(endpoint), options), str(endpoint))
-    if require_tls:
-        _check_tls_only(conf, options)  # last, so that no --cfg or file can undo it unnoticed
+    if secure:  # last, so that no --cfg or file can undo it unnoticed
+        _check_tls_only(conf, options, secure)
+        if rules is None:
+            raise ValueError(f"{secure} the session needs access rules (shared/acl.py), and none were given: "
+                             "every holder of a certificate from the CA could publish on every key")
+        if json.loads(conf.get_json(ACL_KEY)) != rules:
+            raise ValueError(f"{secure} the access rules are nima's own (shared/acl.py): --cfg may not change {ACL_KEY}")
     return conf
+
+
+ACL_KEY = "access_control"
+TLS_FILE_KEYS = ("root_ca_certificate", "listen_private_key", "listen_certificate", "connect_private_key",
+                 "connect_certificate", "enable_mtls")
+"""Keys of ``transport/link/tls`` whose presence means TLS is being set up."""
+TLS_PROTOCOLS = ("tls", "quic")
+"""Link protocols that run over TLS: an endpoint of one means TLS is configured."""
+
+
+def _configures_tls(conf: zenoh.Config, mode: str) -> bool:
+    """Whether the configuration sets up TLS: a ``tls/`` or ``quic/`` endpoint to listen on or
+    connect to, or a certificate, key, CA or ``enable_mtls`` in ``transport/link/tls``."""
+    for side in ("listen", "connect"):
+        if any(str(e).partition("/")[0] in TLS_PROTOCOLS for e in _effective(conf, f"{side}/endpoints", mode)):
+            return True
+    section = json.loads(conf.get_json(TLS_KEY)) or {}
+    return any(section.get(key) is not None for key in TLS_FILE_KEYS)
+
+
+def _access_rules(conf: zenoh.Config, options: ZenohOptions) -> dict | None:
+    """The access control a secure session runs with, put into ``conf``: the program's own
+    (``options.access_control``), or a ``--config`` file's when the caller brings none; None if
+    there is neither. A file whose rules would be overridden is refused."""
+    from_file = json.loads(conf.get_json(ACL_KEY)) or {}
+    if options.access_control is None:
+        return from_file if from_file.get("enabled") is True else None
+    if from_file.get("enabled") is True:
+        raise ValueError(f"--config {options.config_file}: sets {ACL_KEY}, but under TLS nima applies its own rules "
+                         "(shared/acl.py; --tls-trust names who may command or feed a service): remove the section")
+    conf.insert_json5(ACL_KEY, json.dumps(options.access_control))
+    return json.loads(conf.get_json(ACL_KEY))
 
 
 def open_session(options: ZenohOptions) -> zenoh.Session:
@@ -348,8 +410,7 @@ def _effective(conf: zenoh.Config, key: str, mode: str) -> list:
     return list(value or [])
 
 
-def _check_tls_only(conf: zenoh.Config, options: ZenohOptions) -> None:
-    how = "with --tls-*" if options.tls else "with --require-tls"
+def _check_tls_only(conf: zenoh.Config, options: ZenohOptions, how: str) -> None:
     for side in ("listen", "connect"):
         for endpoint in _effective(conf, f"{side}/endpoints", options.mode):
             if not str(endpoint).startswith("tls/"):

@@ -27,6 +27,22 @@ def run_nima(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "nima_app.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
+def wait_listening(proc: subprocess.Popen, port: int, timeout_s: float = 30.0) -> None:
+    """Until a service started by ``spawn`` takes TCP connections on ``port`` (loopback)."""
+    import socket
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.stderr.read()
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+            return
+        except OSError:
+            time.sleep(0.1)
+    proc.kill()
+    raise AssertionError(f"nothing started listening on port {port} within {timeout_s:g} s")
+
+
 def stop_all(*procs: subprocess.Popen | None) -> None:
     for proc in procs:
         if proc is not None and proc.poll() is None:

@@ -26,11 +26,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from compose_tools import COMPOSE, COMPOSE_TLS, DEPLOY, REPO, _clean_env, _compose, _missing, _need, normalized
 from nimaproc import assert_mailbox_accounted
 
-REPO = Path(__file__).resolve().parents[1]
-DEPLOY = REPO / "deploy"
-COMPOSE = DEPLOY / "docker-compose.yml"
 DOCKERFILE = DEPLOY / "Dockerfile"
 HEALTHCHECK = DEPLOY / "healthcheck.py"
 CI_PACKAGES = DEPLOY / "ci-packages.txt"
@@ -38,46 +36,6 @@ BUILD_IMAGE = DEPLOY / "build-image.py"
 IMAGE = "nima-teleop"  # what README-deploy.md builds and the compose file runs by default
 ROLES = {"follower", "relay", "leader"}
 PODMAN_COMPOSE = "podman-compose==1.6.0"  # 1.0.3 (Debian's) mangles exec-form health checks
-
-
-REQUIRED = os.environ.get("NIMA_REQUIRE_SYSTEM_TOOLS") == "1"
-"""Set by .ci/run, which installs deploy/ci-packages.txt: there a missing tool fails the test.
-Elsewhere (a developer's machine without podman) the test is skipped, saying what to install."""
-
-
-def _missing(what: str) -> None:
-    message = f"{what}: apt-get install -y $(cat deploy/ci-packages.txt) (the system packages these tests need)"
-    if REQUIRED:
-        pytest.fail(message)
-    pytest.skip(message)
-
-
-def _need(binary: str) -> str:
-    path = shutil.which(binary)
-    if path is None:
-        _missing(f"`{binary}` is not installed")
-    return path
-
-
-def _compose(*args: str, env: dict | None = None, stdin: str | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run(check=False, args=[_need("docker-compose"), *args], cwd=DEPLOY, capture_output=True, text=True, input=stdin,
-                          env={**_clean_env(), **(env or {})}, timeout=60)
-
-
-def _clean_env() -> dict:
-    """The environment without the variables the compose file reads, so defaults are tested."""
-    return {k: v for k, v in os.environ.items() if not k.startswith("NIMA_")}
-
-
-def normalized(env: dict | None = None) -> dict:
-    """The compose file as docker-compose resolves it (variables substituted, anchors merged)."""
-    out = _compose("-f", str(COMPOSE), "config", env=env)
-    assert out.returncode == 0, out.stderr
-    # docker-compose depends on Debian's python3-yaml; the project's venv need not have PyYAML.
-    parsed = subprocess.run(check=False, args=["/usr/bin/python3", "-c", "import json, sys, yaml; json.dump(yaml.safe_load(sys.stdin), sys.stdout)"],
-                            input=out.stdout, capture_output=True, text=True, timeout=30)
-    assert parsed.returncode == 0, parsed.stderr
-    return json.loads(parsed.stdout)
 
 
 def _flag(command: list[str], name: str) -> str | None:
@@ -157,11 +115,22 @@ def test_config_file_mounted_and_simulated_rig_and_console_by_default():
     assert config["leader"].get("device", "sim") == "sim"
 
 
-def test_tls_variant_is_documented_in_the_compose_file():
-    text = COMPOSE.read_text()
-    for needle in ("--listen=tls/0.0.0.0:7447", "--connect=tls/relay:7448", "tls/follower:7447", "./certs:/etc/nima/certs:ro",
-                   "zenoh-follower-tls.json5", "zenoh-leader-tls.json5", "make-certs.sh"):
-        assert needle in text, needle
+def test_tls_override_is_valid_and_starts_both_services_secure():
+    """The TLS variant, laid over the compose file: valid, both services on tls/ endpoints with
+    --require-tls and the certificates and JSON5 files mounted. (tests/test_secure_starts.py
+    runs its commands and attacks them.)"""
+    assert "docker-compose.tls.yml" in COMPOSE.read_text()
+    out = _compose("-f", str(COMPOSE), "-f", str(COMPOSE_TLS), "config", "-q")
+    assert out.returncode == 0, out.stderr
+    services = normalized(files=(COMPOSE, COMPOSE_TLS))["services"]
+    assert _flag(services["follower"]["command"], "--listen") == "tls/0.0.0.0:7447"
+    assert _flag(services["leader"]["command"], "--connect") == "tls/relay:7448"
+    for role in ("follower", "leader"):
+        command, volumes = services[role]["command"], services[role]["volumes"]
+        assert "--require-tls" in command and _flag(command, "--config") == f"/etc/nima/zenoh-{role}-tls.json5"
+        mounts = {v["target"] if isinstance(v, dict) else v.split(":")[1] for v in volumes}
+        assert {"/etc/nima/certs", f"/etc/nima/zenoh-{role}-tls.json5", "/etc/nima/nima.toml"} <= mounts, mounts
+    assert "tls" not in " ".join(services["relay"]["command"])  # it moves bytes: TLS runs end to end
 
 
 @pytest.mark.parametrize("role", ["follower", "leader"])
@@ -378,7 +347,7 @@ def podman_store(tmp_path_factory):
             seconds = builder.build_image(tag=IMAGE, work=pm / "work", env=env, log=lambda msg: print(f"\n{msg}", end=""))
         except builder.StepFailed as e:
             pytest.fail(f"building the image from {DOCKERFILE.relative_to(REPO)}: {e}")
-        print(f"\nimage built: " + ", ".join(f"{step} {s:.1f} s" for step, s in seconds.items()))
+        print("\nimage built: " + ", ".join(f"{step} {s:.1f} s" for step, s in seconds.items()))
         yield {"env": env, "seconds": seconds}
     finally:
         _run(["podman", "rmi", "--all", "--force"], env=env)

@@ -7,6 +7,7 @@ and overwrite it, so a test can put a NaN or an out-of-range value exactly there
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import msgpack
@@ -91,3 +92,26 @@ def tamper(msg: p.Message, path: tuple[Any, ...], value: float, *more: tuple[tup
             block[index] = new_value
         parent[where[-1]] = block.tobytes()
     return repack(obj)
+
+
+# --- well-formed messages an attacker would send ----------------------------------------------
+
+
+def forged_model(seq: int) -> bytes:
+    """A linear model that renders the device's limit for any motion: 5 000 N/m on z, wide support."""
+    axes = tuple(p.AxisModel(order=1, params=(0.0, 0.0, 0.0) if i < 2 else (5e3, 0.0, 0.0), support_lo=(-1.0, -1.0, -1.0),
+                             support_hi=(1.0, 1.0, 1.0), force_lo_n=-50.0, force_hi_n=50.0, fit_rmse_n=0.0) for i in range(3))
+    now_ns = time.time_ns()
+    return p.encode(p.ImpedanceMsg(seq=seq, stamp_ns=now_ns, window_end_ns=now_ns, window_s=0.3, motion_def="increment",
+                                   increment_s=0.0, reference_pos_m=(0.0, 0.0, 0.0), feature_scale=(1e3, 1e3, 1.0), axes=axes))
+
+
+def forged_motion(seq: int) -> bytes:
+    """A command 4 cm off along x and y, handle held, clutch released."""
+    return p.encode(p.MotionMsg(seq=seq, stamp_ns=time.time_ns(), pos_m=(0.04, 0.04, 0.0), vel_m_s=(0.0, 0.0, 0.0),
+                                quat_wxyz=(1.0, 0.0, 0.0, 0.0), grip=0.0, clutch=False, held=True))
+
+
+def forged_force(seq: int) -> bytes:
+    """A force far beyond any handle's limit, straight down."""
+    return p.encode(p.ForceMsg(seq=seq, stamp_ns=time.time_ns(), force_n=(0.0, 0.0, 999.0)))
