@@ -9,7 +9,6 @@ or a process of its own runs it beside the real-time loop (``follower.model_work
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -30,12 +29,6 @@ class StreamCounts:
     """Models the wire's validation refused (never sent; the leader fades them out as stale)."""
     order_histogram: list[int] = field(default_factory=lambda: [0] * protocol.MAX_ORDER)
     """Models sent, by the order of each axis (``order_histogram[k]``: axes of order k + 1)."""
-
-
-def wall_clock_ns(_t_s: float) -> int:
-    """Message stamps from the wall clock, whatever the pipeline's own time (a service's
-    stamps, from which receivers measure latency)."""
-    return time.time_ns()
 
 
 def pipeline_clock_ns(t_s: float) -> int:

@@ -112,7 +112,7 @@ class FollowerPipeline:
         ``background``: identify in a process of its own (``follower.model_worker``), so that
         ``step`` returns at once and a model goes out at a later step, when it is ready (the
         service's real-time loop; ``stamp_ns`` must then be a module-level function, such as
-        ``model_stream.wall_clock_ns``); otherwise within the step that completes its window
+        ``protocol.WallStamps``); otherwise within the step that completes its window
         (``follower.model_stream``), which keeps a lab run deterministic. ``close`` stops the
         process. Identification and the change rule's counts are in ``stream_counts``."""
         self.config = config
@@ -173,7 +173,7 @@ class FollowerPipeline:
         # While the arm holds for want of fresh commands, a leader that restarted (its seq back
         # at 0, its stamps newer) is obeyed even when no new liveliness token announced it.
         holding = self._command is None or t_s - self._command_t_s > self.config.stale_command_s
-        msg = self._motion_filter.receive(data, protocol.MotionMsg, accept_restart=holding)
+        msg = self._motion_filter.receive(data, protocol.MotionMsg, accept_restart=holding, now_s=t_s)
         if msg is None:
             return
         if holding:  # the end of a hold: no derivative across the gap, or across two handles

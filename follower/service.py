@@ -24,20 +24,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from follower.hardware import HardwareConfig
-from follower.model_stream import wall_clock_ns
 from follower.pipeline import FollowerPipeline, follower_config_for
 from follower.rig import Rig
 from follower.tip_force import NominalCompensation
 from follower.world import SurgicalWorld, WorldConfig
 from follower.zeroing import OffsetZeroing, ZeroingConfig, with_zeroing
-from shared import keys
+from shared import keys, protocol
 from shared.files import save_npz
 from shared.nima import IdentifyConfig
 from shared.console import loop_view
 from shared.presence import Presence
 from shared.realtime import Inbox, LoopClock, RealtimeConfig, RealtimeLoop, TickBudget, warn_refused
 from shared.recording import open_recorder
-from shared.status import RateMeter, SeqGaps, link_counts, loop_figures, status_message
+from shared.status import RateMeter, SeqGaps, link_counts, loop_figures, refused, status_message
 from shared.status import warm_up as warm_up_status
 from shared.transport import REAL_TIME, RingSubscriber
 
@@ -169,7 +168,7 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
     pipeline = FollowerPipeline(follower_config_for(config.method, config.identify, home_tip_m=tuple(rig.home_tip_m),
                                                     publish=config.publish),
                                 extractor,
-                                stamp_ns=wall_clock_ns, background=config.identification == "process")
+                                stamp_ns=protocol.WallStamps(), background=config.identification == "process")
     try:
         return _loop(session, config, rig, pipeline, stop, on_status)
     finally:
@@ -248,7 +247,7 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
                 rates = loop_figures(meter, clock, granted) | meter.rates(t)
                 state = "estop" if pipeline.estopped else "holding" if pipeline.requested_target(rig.t_s) is None else "ok"
                 status = status_message(status_seq, time.time_ns(), "follower", state, rates, pipeline.order_histogram,
-                                        pipeline.motion_filter.dropped_out_of_order, pipeline.motion_filter.invalid)
+                                        refused(pipeline.motion_filter), pipeline.motion_filter.invalid)
                 status_pub.put(status)
                 rec.sent(time.monotonic(), status_key, status)
                 status_seq += 1
@@ -314,7 +313,8 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
     return {"elapsed_s": clock.now_s(), "samples": samples, "sent": {keys.impedance(config.arm): sent["impedance"], keys.force(config.arm): sent["force"],
                                                                   status_key: status_sent},
             "motion_received": inbox.received, "motion_invalid": pipeline.motion_filter.invalid,
-            "motion_dropped": pipeline.motion_filter.dropped_out_of_order, "motion_accepted": pipeline.motion_filter.accepted,
+            "motion_dropped": pipeline.motion_filter.dropped_out_of_order, "motion_implausible": pipeline.motion_filter.implausible,
+            "motion_accepted": pipeline.motion_filter.accepted,
             "leader_restarts": pipeline.motion_filter.restarts,
             "motion_seq": motion_seq.summary(),
             "accounting": {motion_key: link_counts(inbox, pipeline.motion_filter, unheeded=pipeline.counters.from_lost_leader)},
@@ -333,7 +333,7 @@ def _snapshot(config: FollowerServiceConfig, state: str, rates: dict, pipeline: 
             **({"identification": {"models": pipeline.stream_counts.models, "sent/s": round(rates.get("impedance", 0.0), 1),
                                    "joined": worker.coalesced, "held back": worker.held_back}} if worker is not None else {}),
             "link": {"commands/s": round(rates.get("motion_in", 0.0), 1), "invalid": pipeline.motion_filter.invalid,
-                     "out of order": pipeline.motion_filter.dropped_out_of_order},
+                     "out of order": refused(pipeline.motion_filter)},
             "peer": {"name": "leader", "present": leader_present}}
 
 

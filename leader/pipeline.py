@@ -57,7 +57,8 @@ def neutral_camera_rotation(config: HandEyeConfig) -> np.ndarray:
 
 class LeaderPipeline:
     def __init__(self, config: LeaderConfig, stamp_ns=None) -> None:
-        """``stamp_ns(t_s) -> int`` stamps outgoing messages (default: t_s in ns)."""
+        """``stamp_ns(t_s) -> int`` stamps outgoing messages, strictly increasing (default: t_s
+        in ns; a service passes ``protocol.WallStamps``)."""
         self.config = config
         self._stamp_ns = stamp_ns or (lambda t: max(int(round(t * 1e9)), 0))
         self.model_stamp_ns: int | None = None
@@ -98,7 +99,10 @@ class LeaderPipeline:
             self.from_lost_follower["impedance"] += 1
             return
         restarts = self.impedance_filter.restarts
-        msg = self.impedance_filter.receive(data, protocol.ImpedanceMsg)
+        # While the model in use is stale (the force fading), a follower that restarted (its seq
+        # back at 0, its stamps newer) is taken even when no new liveliness token announced it.
+        stale = t_s - self._model_received_s > self.config.render.stale_s
+        msg = self.impedance_filter.receive(data, protocol.ImpedanceMsg, accept_restart=stale, now_s=t_s)
         if self.impedance_filter.restarts != restarts:
             self.laws.reset()  # a restarted follower's seq numbers name other messages
         if msg is not None:
@@ -118,7 +122,8 @@ class LeaderPipeline:
         if self._follower_gone:
             self.from_lost_follower["force"] += 1
             return
-        msg = self.force_filter.receive(data, protocol.ForceMsg)
+        stale = t_s - self._measured_received_s > self.config.render.stale_s
+        msg = self.force_filter.receive(data, protocol.ForceMsg, accept_restart=stale, now_s=t_s)
         if msg is not None:
             self._measured, self._measured_received_s = np.array(msg.force_n), t_s
 

@@ -27,7 +27,7 @@ from shared.console import loop_view
 from shared.presence import Presence
 from shared.realtime import Latest, LoopClock, RealtimeConfig, RealtimeLoop, TickBudget, warn_refused
 from shared.recording import open_recorder
-from shared.status import RateMeter, SeqGaps, link_counts, loop_figures, status_message
+from shared.status import RateMeter, SeqGaps, link_counts, loop_figures, refused, status_message
 from shared.status import warm_up as warm_up_status
 from shared.transport import REAL_TIME, RingSubscriber
 
@@ -91,7 +91,7 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     method = FeedbackMethod.DFR if config.method == "dfr" else FeedbackMethod.NIMA
     clock = LoopClock(1e-3, spin_s=config.loop_spin_s)
     pipeline = LeaderPipeline(LeaderConfig(method=method, render=config.render, hand_eye=config.hand_eye, deadband=config.deadband,
-                                           camera_quat_wxyz=config.camera_quat_wxyz), stamp_ns=lambda _t: time.time_ns())
+                                           camera_quat_wxyz=config.camera_quat_wxyz), stamp_ns=protocol.WallStamps())
     # Newest only, but a model carrying a law is kept until taken: later ones may only name it.
     impedance, force = Latest(keep=protocol.carries_law), Latest()
     impedance_seq = SeqGaps()  # every sample as it arrives: the loop keeps only the newest
@@ -198,7 +198,7 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
                 fresh = pipeline.model is not None or method is FeedbackMethod.DFR
                 health = "estop" if pipeline.estopped else "ok" if fresh and presence.alive.is_set() else "stale"
                 status = status_message(status_seq, time.time_ns(), "leader", health, rates, pipeline.order_histogram,
-                                        dropped=pipeline.impedance_filter.dropped_out_of_order + pipeline.force_filter.dropped_out_of_order,
+                                        dropped=refused(pipeline.impedance_filter) + refused(pipeline.force_filter),
                                         invalid=pipeline.impedance_filter.invalid + pipeline.force_filter.invalid)
                 status_pub.put(status)
                 rec.sent(now, status_key, status)
@@ -237,7 +237,7 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
         "received": {keys.impedance(config.arm): [impedance.received, impedance.bytes], keys.force(config.arm): [force.received, force.bytes]},
         "invalid": pipeline.impedance_filter.invalid + pipeline.force_filter.invalid,
         "law_missing": pipeline.laws.missing,
-        "dropped": pipeline.impedance_filter.dropped_out_of_order + pipeline.force_filter.dropped_out_of_order,
+        "dropped": refused(pipeline.impedance_filter) + refused(pipeline.force_filter),
         "accepted": {keys.impedance(config.arm): pipeline.impedance_filter.accepted, keys.force(config.arm): pipeline.force_filter.accepted},
         "latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None, "p99": float(np.percentile(lat, 99)) if lat.size else None},
         "estopped": pipeline.estopped,
@@ -260,6 +260,6 @@ def _snapshot(config: LeaderServiceConfig, state: str, rates: dict, pipeline: Le
             "link": {"in/s": round(rates.get("impedance_in", 0.0) + rates.get("force_in", 0.0), 1),
                      "out/s": round(rates.get("motion", 0.0), 1),
                      "invalid": pipeline.impedance_filter.invalid + pipeline.force_filter.invalid,
-                     "out of order": pipeline.impedance_filter.dropped_out_of_order + pipeline.force_filter.dropped_out_of_order,
+                     "out of order": refused(pipeline.impedance_filter) + refused(pipeline.force_filter),
                      "law missing": pipeline.laws.missing},
             "peer": {"name": "follower", "present": follower_present}}

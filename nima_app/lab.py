@@ -25,6 +25,7 @@ from leader.pipeline import LeaderConfig, LeaderPipeline
 from nima_app.link import LinkConfig, SimLink
 from nima_app.scenario import PegTransfer
 from shared.nima import FeedbackMethod, IdentifyConfig, ModelKind, RenderConfig
+from shared.status import refused
 
 
 MODEL_METHODS = tuple(kind.value for kind in ModelKind)
@@ -194,7 +195,7 @@ def run_lab(config: LabConfig, scenario: PegTransfer | None = None,
         "to_leader": {"sent": to_leader.sent, "lost": to_leader.lost, "bytes": to_leader.bytes_sent},
         "to_follower": {"sent": to_follower.sent, "lost": to_follower.lost, "bytes": to_follower.bytes_sent},
         "leader_invalid": leader.impedance_filter.invalid + leader.force_filter.invalid,
-        "leader_dropped": leader.impedance_filter.dropped_out_of_order + leader.force_filter.dropped_out_of_order,
+        "leader_dropped": refused(leader.impedance_filter) + refused(leader.force_filter),
         "follower_invalid": follower.motion_filter.invalid,
     }
     return LabRun(config, np.array(lt), np.array(rendered), np.array(handle), np.array(held), ft, measured, true, tip,

@@ -27,6 +27,7 @@ import dataclasses
 import functools
 import math
 import struct
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -843,56 +844,116 @@ def decode(data: bytes, expected_type: type[Message] | None = None) -> Message:
     return _impedance_from_wire({"seq": header.seq, "stamp_ns": header.stamp_ns}, elements)
 
 
+MAX_SEQ_RATE_HZ = 2000.0
+"""The fastest a sender numbers messages on one key: twice the 1 kHz of motion and force."""
+SEQ_SLACK = 64
+"""Sequence numbers a message may run ahead of ``MAX_SEQ_RATE_HZ`` × its stamp's advance."""
+STAMP_SLACK_S = 1.0
+"""How far a message's stamp may run ahead of the time the receiver saw pass since the last one
+it accepted: the delay of that last message beyond this one's, which a link keeping order
+bounds, and more than any stall of a receiver's loop makes it."""
+
+
+class WallStamps:
+    """Message stamps from the wall clock that strictly increase, as ``docs/protocol.md`` §5 asks
+    of a sender: a wall clock stepped back (NTP) repeats the last stamp plus 1 ns until it has
+    caught up, so the receiver's filter never takes the sender's newer messages for replays. One
+    per sending process (an instance pickles, for a process of its own); the argument, a
+    pipeline's time, is not used."""
+
+    def __init__(self) -> None:
+        self.last_ns = 0
+
+    def __call__(self, _t_s: float | None = None) -> int:
+        self.last_ns = max(time.time_ns(), self.last_ns + 1)
+        return self.last_ns
+
+
 class SequenceFilter:
-    """Receiver-side gate for one key: decode, then accept only strictly increasing ``seq``.
+    """Receiver-side gate for one key: decode, then accept only a message newer than the last
+    accepted, in ``seq`` and in ``stamp_ns`` both, and not implausibly far ahead of it.
 
     Zenoh can deliver a stale sample after a newer one (reconnection, multiple routes) and a
     recorded stream can be replayed; acting on an older impedance or motion than the one already
     applied would step the force or the robot backwards. One filter per subscribed key; the
     counters feed ``StatusMsg``.
 
-    A restarted sender counts from 0 again. Its liveliness token reappearing is the signal to
+    **Ahead, but not too far.** Given the receiver's time (``now_s``), a message is also refused
+    (``implausible``) if its stamp runs more than ``STAMP_SLACK_S`` ahead of the time that passed
+    on the receiver since the last acceptance, or its ``seq`` more than ``SEQ_SLACK`` ahead of
+    what ``MAX_SEQ_RATE_HZ`` allows over its stamp's advance: one message with seq 2⁶⁴−1 and a
+    stamp in the year 2262 would otherwise make every later real one look old, and lock its
+    sender out until its token came back.
+
+    **A restarted sender** counts from 0 again. Its liveliness token reappearing is the signal to
     ``reset``; but Zenoh aggregates tokens by key, so a new sender that appears while the old
     one's token lingers (a dead host whose session has not yet timed out) produces no such
     signal. ``receive(..., accept_restart=True)`` covers that case: the caller passes it while
     nothing has been accepted for longer than its staleness limit (its safe state is on), and a
     message whose ``seq`` went back but whose ``stamp_ns`` is newer than the last accepted one is
-    then taken as a restarted sender's, not as a replay (a replay carries old stamps).
+    then taken as a restarted sender's, not as a replay (a replay carries old stamps). After a
+    ``reset`` the filter still remembers the newest stamp it ever accepted: a message stamped no
+    later is a replay of the sender before the restart, and refused.
     """
 
     def __init__(self) -> None:
         self.last_seq: int | None = None
         self.last_stamp_ns: int | None = None
+        self.newest_stamp_ns: int | None = None
+        """The newest stamp ever accepted, kept across ``reset``: older ones are replays."""
+        self._accepted_s: float | None = None
         self.accepted = 0
         self.dropped_out_of_order = 0
+        self.implausible = 0
+        """Messages refused for running too far ahead (the class docstring)."""
         self.invalid = 0
         self.restarts = 0
         """Senders taken as restarted: by ``reset`` or by a newer stamp with ``accept_restart``."""
         self.last_error: str | None = None
 
-    def receive(self, data: bytes, expected_type: type[M], accept_restart: bool = False) -> M | None:
-        """Return the decoded message if it is valid and newer than the last accepted, else None."""
+    def receive(self, data: bytes, expected_type: type[M], accept_restart: bool = False, now_s: float | None = None) -> M | None:
+        """Return the decoded message if it is valid and newer than the last accepted, else None.
+        ``now_s``: when it arrived, on the receiver's monotonic clock [s] (None: the bounds on how
+        far ahead it may run are not applied)."""
         try:
             msg = decode(data, expected_type)
         except ProtocolError as exc:
             self.invalid += 1
             self.last_error = str(exc)
             return None
-        if self.last_seq is not None and msg.seq <= self.last_seq:
-            if not (accept_restart and msg.stamp_ns > self.last_stamp_ns):
+        if self.last_seq is None:
+            if self.newest_stamp_ns is not None and msg.stamp_ns <= self.newest_stamp_ns:
+                self.dropped_out_of_order += 1  # stamped before the reset: the previous sender's
+                return None
+        else:
+            restart = msg.seq <= self.last_seq
+            if msg.stamp_ns <= self.last_stamp_ns or (restart and not accept_restart):
                 self.dropped_out_of_order += 1
                 return None
-            self.restarts += 1
+            if now_s is not None and self._too_far_ahead(msg, now_s, restart):
+                self.implausible += 1
+                self.last_error = f"seq {msg.seq}, stamp_ns {msg.stamp_ns}: too far ahead of the last accepted"
+                return None
+            self.restarts += restart
         self.last_seq, self.last_stamp_ns = msg.seq, msg.stamp_ns
+        self.newest_stamp_ns = max(self.newest_stamp_ns or 0, msg.stamp_ns)
+        self._accepted_s = now_s
         self.accepted += 1
         return msg
+
+    def _too_far_ahead(self, msg: Message, now_s: float, restart: bool) -> bool:
+        stamp_step_s = (msg.stamp_ns - self.last_stamp_ns) * 1e-9
+        elapsed_s = max(now_s - self._accepted_s, 0.0) if self._accepted_s is not None else 0.0
+        if stamp_step_s > elapsed_s + STAMP_SLACK_S:
+            return True
+        return not restart and msg.seq - self.last_seq > SEQ_SLACK + MAX_SEQ_RATE_HZ * stamp_step_s
 
     def reset(self) -> None:
         """Forget the last ``seq``: call when the sender's liveliness token reappears, because a
         restarted sender counts from 0 again and would otherwise be dropped until it caught up."""
         if self.last_seq is not None:
             self.restarts += 1
-        self.last_seq = self.last_stamp_ns = None
+        self.last_seq = self.last_stamp_ns = self._accepted_s = None
 
 
 def carries_law(data: bytes) -> bool:

@@ -123,12 +123,19 @@ class SeqGaps:
                 "types": dict(self.types), "gaps_at": list(self.gaps_at)}
 
 
+def refused(seq_filter: protocol.SequenceFilter) -> int:
+    """Valid messages a key's filter refused: out of order, replayed or implausibly far ahead
+    (a status message's ``dropped``)."""
+    return seq_filter.dropped_out_of_order + seq_filter.implausible
+
+
 def link_counts(mailbox, seq_filter: protocol.SequenceFilter, unheeded: int = 0) -> dict[str, int]:
     """Where every payload a subscriber received on one key went: ``received == dropped (by the
-    mailbox) + pending (still in it at the end) + unheeded + invalid + out_of_order + accepted``.
-    ``unheeded``: taken while the sender's liveliness token was gone, so left unread
-    (``shared/presence.py``); the last three are counted by the key's ``SequenceFilter``, which
+    mailbox) + pending (still in it at the end) + unheeded + invalid + out_of_order + implausible
+    + accepted``. ``unheeded``: taken while the sender's liveliness token was gone, so left unread
+    (``shared/presence.py``); the last four are counted by the key's ``SequenceFilter``, which
     sees every other payload taken."""
     counts = mailbox.counts()
     return {"received": counts["received"], "dropped": counts["dropped"], "pending": counts["pending"], "unheeded": unheeded,
-            "invalid": seq_filter.invalid, "out_of_order": seq_filter.dropped_out_of_order, "accepted": seq_filter.accepted}
+            "invalid": seq_filter.invalid, "out_of_order": seq_filter.dropped_out_of_order,
+            "implausible": seq_filter.implausible, "accepted": seq_filter.accepted}

@@ -89,6 +89,7 @@ def assert_link_accounted(sent: int, seq: dict, max_lost: float = 0.001) -> dict
 def assert_mailbox_accounted(counts: dict) -> None:
     """Every payload a service's subscriber received on one key (``link_counts``) was dropped by
     its mailbox, still in it at the end, left unread while its sender's token was gone, or
-    rejected or accepted by the key's sequence filter."""
+    rejected (invalid, out of order, implausibly far ahead) or accepted by the key's sequence
+    filter."""
     assert counts["received"] == (counts["dropped"] + counts["pending"] + counts["unheeded"] + counts["invalid"]
-                                  + counts["out_of_order"] + counts["accepted"]), counts
+                                  + counts["out_of_order"] + counts["implausible"] + counts["accepted"]), counts

@@ -308,6 +308,7 @@ class SpecLeader:
 
     def __init__(self):
         self.model, self.received_s, self.last_seq = None, -math.inf, -1
+        self.last_stamp_ns, self.accepted_s = -1, None
         self.law_seq, self.law = None, None
         self.f = [0.0, 0.0, 0.0]
         self.t = None
@@ -320,9 +321,13 @@ class SpecLeader:
             m = decode(payload, "impedance")
         except SpecError:
             return
-        if m["seq"] <= self.last_seq:
+        if m["seq"] <= self.last_seq or m["stamp_ns"] <= self.last_stamp_ns:  # §5: both strictly greater
             return
-        self.last_seq = m["seq"]
+        if self.accepted_s is not None:  # §5: not implausibly far ahead
+            step_s = (m["stamp_ns"] - self.last_stamp_ns) / 1e9
+            if step_s > (t_s - self.accepted_s) + 1.0 or m["seq"] - self.last_seq > 64 + 2000 * step_s:
+                return
+        self.last_seq, self.last_stamp_ns, self.accepted_s = m["seq"], m["stamp_ns"], t_s
         if "memory" in m:  # §5: keep the newest law received in full, with its message's seq
             self.law_seq, self.law = m["seq"], m["memory"]
         if "law_seq" in m:

@@ -52,19 +52,20 @@ def test_latest_keeps_a_law_until_the_loop_took_it() -> None:
 
 
 def _motion(seq: int) -> bytes:
-    return protocol.encode(protocol.MotionMsg(seq=seq, stamp_ns=1, pos_m=(0, 0, 0), vel_m_s=(0, 0, 0), quat_wxyz=(1, 0, 0, 0),
-                                              grip=1.0, clutch=False, held=True))
+    return protocol.encode(protocol.MotionMsg(seq=seq, stamp_ns=1 + seq, pos_m=(0, 0, 0), vel_m_s=(0, 0, 0),
+                                              quat_wxyz=(1, 0, 0, 0), grip=1.0, clutch=False, held=True))
 
 
 def test_link_counts_split_what_was_taken_by_the_filters_verdict() -> None:
     inbox, seq_filter = Inbox(maxlen=4), protocol.SequenceFilter()
-    for payload in (_motion(0), _motion(1), b"garbage", _motion(3), _motion(1)):
-        inbox.put(0.0, payload)  # the first is pushed out
+    # Taken: garbage (invalid), 3 (accepted), 1 again (out of order), 10**6 (far too far ahead).
+    for payload in (_motion(0), _motion(1), b"garbage", _motion(3), _motion(1), _motion(10**6)):
+        inbox.put(0.0, payload)  # the first two are pushed out
     for _, payload in inbox.take_all():
-        seq_filter.receive(payload, protocol.MotionMsg)
+        seq_filter.receive(payload, protocol.MotionMsg, now_s=0.0)
     inbox.put(0.0, _motion(4))  # still there at the end
-    assert link_counts(inbox, seq_filter) == {"received": 6, "dropped": 1, "pending": 1, "unheeded": 0, "invalid": 1,
-                                              "out_of_order": 1, "accepted": 2}
+    assert link_counts(inbox, seq_filter) == {"received": 7, "dropped": 2, "pending": 1, "unheeded": 0, "invalid": 1,
+                                              "out_of_order": 1, "implausible": 1, "accepted": 1}
 
 
 def test_seq_gaps_report_the_first_and_newest_seq_seen() -> None:

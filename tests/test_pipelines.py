@@ -258,6 +258,25 @@ def test_leader_takes_nothing_from_a_follower_whose_token_went_until_one_is_back
     assert np.linalg.norm(f) > 1.9 and leader.impedance_filter.dropped_out_of_order == 0
 
 
+def test_leader_takes_a_restarted_follower_whose_token_it_never_saw_change() -> None:
+    """As the follower does for a new console: Zenoh aggregates tokens by key, so a follower
+    restarted while the old one's token lingers makes no new token. Once the model in use is
+    stale, the new follower's (seq back at 0, stamps newer) is taken; a replay of the old one's
+    (older stamps) is not."""
+    render = RenderConfig()
+    leader = LeaderPipeline(LeaderConfig(render=render))
+    for k in range(20):
+        leader.on_impedance(k * 0.01, _impedance(500 + k, k * 0.01))
+    leader.on_impedance(0.2, _impedance(0, 0.2))  # fresh model still in use: dropped
+    assert leader.impedance_filter.dropped_out_of_order == 1
+    late = 0.19 + render.stale_s + 0.01
+    leader.on_impedance(late, _impedance(1, late))
+    assert leader.impedance_filter.restarts == 1 and leader.model_age_s(late) == 0.0
+    stale_again = late + render.stale_s + 0.01
+    leader.on_impedance(stale_again, _impedance(510, 0.1))  # the old follower's, replayed
+    assert leader.impedance_filter.dropped_out_of_order == 2 and leader.model_age_s(stale_again) > render.stale_s
+
+
 def test_leader_force_follows_the_handle_through_the_model() -> None:
     leader = LeaderPipeline(LeaderConfig())
     leader.on_impedance(0.0, _impedance(0, 0.0, _spring_model(reference=(0.0, 0.0, -0.002))))
@@ -292,7 +311,7 @@ def test_leader_dfr_renders_the_received_force() -> None:
     measured = (1.0, -0.5, 0.3)
     f, _ = leader.step(0.0, _state(0.0))
     assert np.array_equal(f, np.zeros(3))
-    leader.on_force(0.0, protocol.encode(protocol.ForceMsg(seq=0, stamp_ns=0, force_n=measured)))
+    leader.on_force(0.0, protocol.encode(protocol.ForceMsg(seq=0, stamp_ns=1, force_n=measured)))
     forces = []
     for k in range(1, 40):
         t = k * 1e-3
@@ -304,7 +323,7 @@ def test_leader_dfr_renders_the_received_force() -> None:
     np.testing.assert_allclose(forces[-1], measured, atol=1e-12)
     # Never models in DFR: an impedance message changes nothing.
     leader.on_impedance(0.04, _impedance(0, 0.04))
-    leader.on_force(0.04, protocol.encode(protocol.ForceMsg(seq=100, stamp_ns=0, force_n=measured)))
+    leader.on_force(0.04, protocol.encode(protocol.ForceMsg(seq=100, stamp_ns=101, force_n=measured)))
     f, _ = leader.step(0.04, _state(0.04))
     np.testing.assert_allclose(f, measured, atol=1e-12)
 
@@ -322,13 +341,13 @@ def test_leader_drops_replayed_and_counts_invalid_messages() -> None:
     np.testing.assert_allclose(f, [0.0, 0.0, 2.0], atol=1e-12)  # still the seq-5 model (k = -2)
 
     dfr = LeaderPipeline(LeaderConfig(method=FeedbackMethod.DFR))
-    dfr.on_force(0.0, protocol.encode(protocol.ForceMsg(seq=2, stamp_ns=0, force_n=(0.0, 1.0, 0.0))))
-    dfr.on_force(0.001, protocol.encode(protocol.ForceMsg(seq=1, stamp_ns=0, force_n=(0.0, -3.0, 0.0))))
+    dfr.on_force(0.0, protocol.encode(protocol.ForceMsg(seq=2, stamp_ns=2, force_n=(0.0, 1.0, 0.0))))
+    dfr.on_force(0.001, protocol.encode(protocol.ForceMsg(seq=1, stamp_ns=1, force_n=(0.0, -3.0, 0.0))))
     assert dfr.force_filter.dropped_out_of_order == 1
     for k in range(50):
         f, _ = dfr.step(k * 1e-3, _state(k * 1e-3))
         if k % 10 == 0:  # keep it fresh with newer copies of the same force
-            dfr.on_force(k * 1e-3, protocol.encode(protocol.ForceMsg(seq=3 + k, stamp_ns=0, force_n=(0.0, 1.0, 0.0))))
+            dfr.on_force(k * 1e-3, protocol.encode(protocol.ForceMsg(seq=3 + k, stamp_ns=3 + k, force_n=(0.0, 1.0, 0.0))))
     np.testing.assert_allclose(f, [0.0, 1.0, 0.0], atol=1e-12)
 
 
@@ -390,7 +409,7 @@ def test_leader_hand_eye_maps_motion_into_the_camera_view_and_force_back() -> No
     sent = []
     for k in range(300):
         t = k * 1e-3
-        leader.on_force(t, protocol.encode(protocol.ForceMsg(seq=k, stamp_ns=0, force_n=tuple(measured))))
+        leader.on_force(t, protocol.encode(protocol.ForceMsg(seq=k, stamp_ns=k + 1, force_n=tuple(measured))))
         held = not 100 <= k < 150  # let go for 50 ms: the clutch
         device_force, motion = leader.step(t, _moving_state(t, 0.01 * k * 1e-3 * right * 10, 0.1 * right, held))
         sent.append(protocol.decode(motion, protocol.MotionMsg))
@@ -413,7 +432,7 @@ def test_leader_hand_eye_maps_motion_into_the_camera_view_and_force_back() -> No
 def test_leader_without_hand_eye_passes_motion_and_force_through() -> None:
     leader = LeaderPipeline(LeaderConfig(method=FeedbackMethod.DFR))
     for k in range(60):
-        leader.on_force(k * 1e-3, protocol.encode(protocol.ForceMsg(seq=k, stamp_ns=0, force_n=(0.0, 0.5, 1.0))))
+        leader.on_force(k * 1e-3, protocol.encode(protocol.ForceMsg(seq=k, stamp_ns=k + 1, force_n=(0.0, 0.5, 1.0))))
         force, motion = leader.step(k * 1e-3, _moving_state(k * 1e-3, (0.001 * k, 0.0, 0.0), (1.0, 0.0, 0.0)))
     msg = protocol.decode(motion, protocol.MotionMsg)
     np.testing.assert_allclose(msg.pos_m, (0.059, 0.0, 0.0))
@@ -461,7 +480,7 @@ def test_a_model_naming_a_lost_law_is_not_applied() -> None:
     naming_lost = dc_replace(with_law, seq=3, stamp_ns=2 * 10**9, memory=None, law_seq=2)  # seq 2 never arrived
     leader.on_impedance(0.05, protocol.encode(naming_lost))
     assert leader.model is first and leader.laws.missing == 1
-    naming_held = dc_replace(naming_lost, seq=4, law_seq=1)
+    naming_held = dc_replace(naming_lost, seq=4, stamp_ns=naming_lost.stamp_ns + 10**6, law_seq=1)
     leader.on_impedance(0.06, protocol.encode(naming_held))
     assert leader.model is not first and leader.model.memory is not None and leader.laws.missing == 1
 

@@ -27,6 +27,10 @@ from hypothesis import strategies as st
 
 from shared import protocol as p
 from shared.protocol import (
+    MAX_SEQ,
+    MAX_SEQ_RATE_HZ,
+    SEQ_SLACK,
+    STAMP_SLACK_S,
     AxisModel,
     ForceMsg,
     ImpedanceMsg,
@@ -805,17 +809,71 @@ def test_filter_counts_invalid_without_moving_last_seq() -> None:
     assert f.receive(force_bytes(4), ForceMsg) is not None
 
 
-def test_filter_reset_accepts_a_restarted_sender() -> None:
-    f = SequenceFilter()
-    f.receive(force_bytes(100), ForceMsg)
-    assert f.receive(force_bytes(0), ForceMsg) is None
-    f.reset()
-    assert f.receive(force_bytes(0), ForceMsg) is not None
-    assert (f.accepted, f.dropped_out_of_order) == (2, 1)
-
-
 def force_at(seq: int, stamp_ns: int) -> bytes:
     return encode(ForceMsg(seq=seq, stamp_ns=stamp_ns, force_n=(0.0, 0.0, 1.0)))
+
+
+def test_filter_reset_accepts_a_restarted_sender_but_not_a_replay_of_the_one_before() -> None:
+    f = SequenceFilter()
+    for seq in range(101):
+        f.receive(force_at(seq, 1_000 + seq), ForceMsg)
+    assert f.receive(force_at(0, 2_000), ForceMsg) is None
+    f.reset()
+    # The sender before the restart, replayed: seq numbers the new filter has not seen, old stamps.
+    assert f.receive(force_at(60, 1_060), ForceMsg) is None
+    assert f.receive(force_at(100, 1_100), ForceMsg) is None
+    assert f.receive(force_at(0, 2_000), ForceMsg).seq == 0  # the restarted sender, stamped later
+    assert f.receive(force_at(61, 1_061), ForceMsg) is None  # and a replay after it
+    assert (f.accepted, f.dropped_out_of_order) == (102, 4)
+
+
+def test_filter_needs_seq_and_stamp_both_newer() -> None:
+    f = SequenceFilter()
+    assert f.receive(force_at(5, 5_000), ForceMsg) is not None
+    assert f.receive(force_at(6, 5_000), ForceMsg) is None  # a higher seq on an old stamp: a forgery or a replay
+    assert f.receive(force_at(4, 6_000), ForceMsg) is None  # a newer stamp on an old seq, not asked to take a restart
+    assert f.receive(force_at(6, 6_000), ForceMsg).seq == 6
+
+
+SECOND_NS = 1_000_000_000
+
+
+def test_filter_refuses_a_jump_ahead_and_the_sender_is_heard_again_at_once() -> None:
+    """One message with seq 2^64-1 and a stamp in 2262 locked a real sender out until its token
+    came back. Against the receiver's clock it is implausible and refused, and the real sender's
+    next message is taken."""
+    f = SequenceFilter()
+    t0 = 1_700_000_000 * SECOND_NS
+    for i in range(10):  # 1 kHz for 10 ms, received as sent
+        assert f.receive(force_at(i, t0 + i * 1_000_000), ForceMsg, now_s=100.0 + i * 1e-3) is not None
+    assert f.receive(force_at(MAX_SEQ, 2**63 - 1), ForceMsg, now_s=100.0105) is None
+    assert f.receive(force_at(10**9, t0 + 10 * 1_000_000), ForceMsg, now_s=100.0106) is None  # seq alone too far
+    assert f.receive(force_at(10, t0 + 10 * 1_000_000), ForceMsg, now_s=100.011).seq == 10
+    assert (f.implausible, f.accepted) == (2, 11)
+    # A stamp 1 s beyond the time that passed is still taken (the slack: a late previous one)...
+    assert f.receive(force_at(11, t0 + 10 * 1_000_000 + int(0.9 * SECOND_NS)), ForceMsg, now_s=100.012) is not None
+    # ...as is a stamp seconds on after a receiver's stall of as long, and the seq numbers in them.
+    assert f.receive(force_at(5011, t0 + 4 * SECOND_NS), ForceMsg, now_s=104.0) is not None
+    assert f.implausible == 2
+
+
+def test_filter_a_forged_jump_locks_a_real_sender_out_for_about_a_second_at_most() -> None:
+    """The worst a sender of valid messages can do within the bounds: a message as far ahead as
+    they allow. The real sender, at 1 kHz, is heard again within STAMP_SLACK_S and its holding
+    receiver's restart rule (accept_restart while stale)."""
+    f = SequenceFilter()
+    t0 = 1_700_000_000 * SECOND_NS
+    assert f.receive(force_at(0, t0), ForceMsg, now_s=0.0) is not None
+    forged = force_at(SEQ_SLACK + int(MAX_SEQ_RATE_HZ * STAMP_SLACK_S), t0 + int(STAMP_SLACK_S * SECOND_NS))
+    assert f.receive(forged, ForceMsg, now_s=0.0) is not None
+    heard_at = None
+    for i in range(1, 3000):
+        now = i * 1e-3
+        stale = now - 0.0 > 0.1  # the receiver's staleness limit, 0.1 s after the forged message
+        if f.receive(force_at(i, t0 + i * 1_000_000), ForceMsg, accept_restart=stale, now_s=now) is not None:
+            heard_at = now
+            break
+    assert heard_at is not None and heard_at <= STAMP_SLACK_S + 0.01
 
 
 def test_filter_takes_a_restarted_sender_only_when_asked_and_only_with_newer_stamps() -> None:

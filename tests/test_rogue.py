@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import random
+import signal
 import time
 
 import msgpack
@@ -19,6 +20,7 @@ from follower.safety import TipLimits
 from nima_app.services_demo import free_port
 from shared import keys, protocol
 from shared.nima import RenderConfig
+from shared.recording import read_session
 from shared.transport import ZenohOptions, open_session
 
 FLOOD_S = 10.0
@@ -116,3 +118,49 @@ def test_services_survive_a_rogue_peer_on_every_key(tmp_path) -> None:
     limits = TipLimits()
     assert len(moving) > 0  # the arm followed the leader through the flood, however slowly the host ran
     assert np.all(moving >= np.array(limits.low_m) - 1e-12) and np.all(moving <= np.array(limits.high_m) + 1e-12)
+
+
+def test_a_replay_across_a_leader_restart_and_a_jump_ahead_are_refused(tmp_path) -> None:
+    """A peer that can publish motion (a leader's certificate, or plain TCP as here) replays the
+    first leader's commands after it was replaced by a second, and then sends one message with
+    seq 2^64-1 and a stamp in 2262. The follower takes none of them, and nothing of the second
+    leader's is lost for them: every refused message is the attacker's, every real one taken."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    follower = spawn("follower", "--listen", endpoint, "--duration-s", "40", "--stats", str(tmp_path / "f.json"))
+    first = spawn("leader", "--connect", endpoint, "--duration-s", "3", "--session-record", str(tmp_path / "l1.rec"),
+                  "--stats", str(tmp_path / "l1.json"))
+    second = None
+    try:
+        assert first.wait(timeout=60) == 0, first.stderr.read()
+        recorded = read_session(tmp_path / "l1.rec").sent[keys.motion("left")].data
+        second = spawn("leader", "--connect", endpoint, "--duration-s", "6", "--stats", str(tmp_path / "l2.json"))
+        assert second.stdout.readline().startswith("nima leader: follower found"), second.stderr.read()
+        with open_session(ZenohOptions(connect=(endpoint,), cfg=("listen/endpoints:[]",))) as attacker:
+            pub = attacker.declare_publisher(keys.motion("left"), congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(1.0)
+            replayed = recorded[len(recorded) // 2:][:400]
+            for payload in replayed:
+                pub.put(payload)
+                time.sleep(0.002)
+            pub.put(protocol.encode(protocol.MotionMsg(seq=protocol.MAX_SEQ, stamp_ns=2**63 - 1, pos_m=(0.04, 0.04, 0.0),
+                                                       vel_m_s=(0.0, 0.0, 0.0), quat_wxyz=(1.0, 0.0, 0.0, 0.0), grip=0.0,
+                                                       clutch=False, held=True)))
+            time.sleep(0.5)
+        assert second.wait(timeout=60) == 0, second.stderr.read()
+        follower.send_signal(signal.SIGINT)
+        assert follower.wait(timeout=60) == 0, follower.stderr.read()
+    finally:
+        stop_all(follower, first, second)
+    f = json.loads((tmp_path / "f.json").read_text())
+    sent = [json.loads((tmp_path / f"l{i}.json").read_text())["sent"][keys.motion("left")][0] for i in (1, 2)]
+    m = f["accounting"][keys.motion("left")]
+    refused = m["out_of_order"] + m["implausible"]
+    print(f"leaders sent {sent}; the attacker replayed {len(replayed)} and sent 1 jump; the follower {m}")
+    assert_mailbox_accounted(m)
+    assert len(replayed) >= 300 and m["dropped"] == m["pending"] == m["invalid"] == 0
+    assert m["received"] == sum(sent) + len(replayed) + 1  # loopback, BLOCK: nothing lost on the way
+    assert m["implausible"] >= 1  # the jump
+    # Every attack message refused; of the real ones, only those sent while the first leader's
+    # token was gone (its last few) went unheeded, none was refused.
+    assert refused == len(replayed) + 1, m
+    assert m["accepted"] == sum(sent) - m["unheeded"]

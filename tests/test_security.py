@@ -207,7 +207,7 @@ def _feed_the_leader(pki: dict, tmp_path: Path, sender: str) -> dict:
             publisher = peer.declare_publisher(keys.force("left"), allowed_destination=zenoh.Locality.REMOTE)
             time.sleep(0.5)
             for seq in range(500):
-                publisher.put(protocol.encode(protocol.ForceMsg(seq=10**6 + seq, stamp_ns=1, force_n=(0.0, 0.0, 5.0))))
+                publisher.put(forged_force(10**6 + seq))
                 time.sleep(0.002)
         _finish(leader)
     finally:
