@@ -38,7 +38,7 @@ from shared.realtime import Inbox, LoopClock, RealtimeConfig, RealtimeLoop, Tick
 from shared.recording import open_recorder
 from shared.status import RateMeter, SeqGaps, link_counts, loop_figures, refused, status_message
 from shared.status import warm_up as warm_up_status
-from shared.transport import REAL_TIME, RingSubscriber
+from shared.transport import DRAIN_KEEP, REAL_TIME, RingSubscriber
 
 
 @dataclass(frozen=True)
@@ -216,7 +216,7 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
 
     def take_inputs() -> None:
         """The leader's presence, then the commands that arrived since the last call."""
-        subscriber.drain(on_motion)
+        subscriber.drain(on_motion, DRAIN_KEEP, motion_seq.superseded)
         if leader.take_lost():
             pipeline.on_leader_lost()
             rec.event(time.monotonic(), "leader_lost")
@@ -297,7 +297,7 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
         realtime.restore()
         # The model stream and the token go first: the leader fades out while the rig closes.
         token.undeclare()
-        subscriber.drain(on_motion, limit=subscriber.capacity)  # what arrived after the last tick: received, pending
+        subscriber.drain(on_motion, subscriber.capacity)  # what arrived after the last tick: received, pending
         subscriber.undeclare()
         estop_subscriber.undeclare()
         leader_subscriber.undeclare()
@@ -317,7 +317,8 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
             "motion_accepted": pipeline.motion_filter.accepted,
             "leader_restarts": pipeline.motion_filter.restarts,
             "motion_seq": motion_seq.summary(),
-            "accounting": {motion_key: link_counts(inbox, pipeline.motion_filter, unheeded=pipeline.counters.from_lost_leader)},
+            "accounting": {motion_key: link_counts(subscriber, inbox, pipeline.motion_filter,
+                                                   unheeded=pipeline.counters.from_lost_leader)},
             "home_tip_m": list(rig.home_tip_m), "loop": clock.stats(), "realtime": realtime.granted,
             "identification": _identification_counts(pipeline), "tick_budget": budget.summary(clock.period_s),
             "estopped": pipeline.estopped, "clamped": pipeline.counters.clamped,

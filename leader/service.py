@@ -29,7 +29,7 @@ from shared.realtime import Latest, LoopClock, RealtimeConfig, RealtimeLoop, Tic
 from shared.recording import open_recorder
 from shared.status import RateMeter, SeqGaps, link_counts, loop_figures, refused, status_message
 from shared.status import warm_up as warm_up_status
-from shared.transport import REAL_TIME, RingSubscriber
+from shared.transport import DRAIN_KEEP, REAL_TIME, RingSubscriber
 
 
 TICK_SECTIONS = ("inputs", "device", "render", "output", "status")
@@ -104,8 +104,9 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
         force.put(clock.now_s(), payload)
 
     # Drained by the loop at each tick: no Python runs in zenoh's threads for the control streams.
-    rings = [(RingSubscriber(session, keys.impedance(config.arm)), on_impedance), (RingSubscriber(session, keys.force(config.arm)), on_force)]
-    subs = [ring for ring, _ in rings]
+    impedance_ring, force_ring = RingSubscriber(session, keys.impedance(config.arm)), RingSubscriber(session, keys.force(config.arm))
+    rings = [(impedance_ring, on_impedance, impedance_seq.superseded), (force_ring, on_force, None)]
+    subs = [ring for ring, _, _ in rings]
     estop = threading.Event()
     subs.append(session.declare_subscriber(keys.ESTOP, lambda _sample: estop.set()))  # any payload: fail safe
     presence = Presence()
@@ -157,8 +158,8 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
             if presence.take_back():
                 pipeline.on_follower_back()
                 rec.event(now, "follower_back")
-            for ring, on_payload in rings:
-                ring.drain(on_payload)
+            for ring, on_payload, on_superseded in rings:
+                ring.drain(on_payload, DRAIN_KEEP, on_superseded)
             items = impedance.take_all()
             for item in items:
                 rec.received(now, impedance_key, item[1])
@@ -215,8 +216,8 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
             budget.lap(OUTPUT)
     finally:
         realtime.restore()
-        for ring, on_payload in rings:  # what arrived after the last tick is received, and pending
-            ring.drain(on_payload, limit=ring.capacity)
+        for ring, on_payload, _ in rings:  # what arrived after the last tick is received, and pending
+            ring.drain(on_payload, ring.capacity)
         device.close()
         rec.close()
         token.undeclare()
@@ -242,8 +243,9 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
         "latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None, "p99": float(np.percentile(lat, 99)) if lat.size else None},
         "estopped": pipeline.estopped,
         "impedance_seq": impedance_seq.summary(),
-        "accounting": {impedance_key: link_counts(impedance, pipeline.impedance_filter, pipeline.from_lost_follower["impedance"]),
-                       force_key: link_counts(force, pipeline.force_filter, pipeline.from_lost_follower["force"])},
+        "accounting": {impedance_key: link_counts(impedance_ring, impedance, pipeline.impedance_filter,
+                                                  pipeline.from_lost_follower["impedance"]),
+                       force_key: link_counts(force_ring, force, pipeline.force_filter, pipeline.from_lost_follower["force"])},
     }
 
 

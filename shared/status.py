@@ -80,13 +80,17 @@ class SeqGaps:
     increase, and the first and newest ``seq``: with the sender's count of messages sent (seq 0
     on), those say how many it sent before this receiver's first sample (before the route was
     up) and after its newest (after it stopped listening). Only the header is looked at, so any
-    message type counts, valid or not."""
+    message type counts, valid or not. Samples a drain superseded unread (``superseded``) after
+    the first one read are holes too, ``seq_superseded`` of the missing; those before it are
+    ``superseded_before_first``, among the seq numbers below the first."""
 
     def __init__(self) -> None:
         self.received = 0
         self.unreadable = 0
         """Payloads without a readable message header (``protocol.peek``)."""
         self.missing = 0
+        self.superseded_unread = 0
+        self.superseded_before_first = 0
         self.not_increasing = 0
         self.first: int | None = None
         self.last: int | None = None
@@ -117,8 +121,16 @@ class SeqGaps:
                 self.not_increasing += 1
         self.last = seq
 
+    def superseded(self, count: int) -> None:
+        """``count`` samples arrived that a drain left unread (newer ones superseded them)."""
+        if self.first is None:
+            self.superseded_before_first += count
+        else:
+            self.superseded_unread += count
+
     def summary(self) -> dict:
         return {"received": self.received, "unreadable": self.unreadable, "seq_missing": self.missing,
+                "seq_superseded": self.superseded_unread, "superseded_before_first": self.superseded_before_first,
                 "seq_not_increasing": self.not_increasing, "seq_first": self.first, "seq_last": self.last, "seq_highest": self.highest,
                 "types": dict(self.types), "gaps_at": list(self.gaps_at)}
 
@@ -129,13 +141,17 @@ def refused(seq_filter: protocol.SequenceFilter) -> int:
     return seq_filter.dropped_out_of_order + seq_filter.implausible
 
 
-def link_counts(mailbox, seq_filter: protocol.SequenceFilter, unheeded: int = 0) -> dict[str, int]:
-    """Where every payload a subscriber received on one key went: ``received == dropped (by the
-    mailbox) + pending (still in it at the end) + unheeded + invalid + out_of_order + implausible
-    + accepted``. ``unheeded``: taken while the sender's liveliness token was gone, so left unread
-    (``shared/presence.py``); the last four are counted by the key's ``SequenceFilter``, which
-    sees every other payload taken."""
-    counts = mailbox.counts()
-    return {"received": counts["received"], "dropped": counts["dropped"], "pending": counts["pending"], "unheeded": unheeded,
-            "invalid": seq_filter.invalid, "out_of_order": seq_filter.dropped_out_of_order,
-            "implausible": seq_filter.implausible, "accepted": seq_filter.accepted}
+def link_counts(ring, mailbox, seq_filter: protocol.SequenceFilter, unheeded: int = 0) -> dict[str, int]:
+    """Where every payload a subscriber received on one key went, whoever sent it: ``received
+    (taken from the ring) == superseded (left unread by a drain, newer ones taken instead) +
+    dropped (by the mailbox) + pending (still in it at the end) + unheeded + invalid +
+    out_of_order + implausible + accepted``. ``unheeded``: taken while the sender's liveliness
+    token was gone, so left unread (``shared/presence.py``); the last four are counted by the
+    key's ``SequenceFilter``, which sees every other payload taken. ``ring_full_drains``: drains
+    that found zenoh's ring full, before which it may have dropped samples uncounted
+    (``shared.transport.RingSubscriber``)."""
+    counts, ring_counts = mailbox.counts(), ring.counts()
+    return {"received": ring_counts["taken"], "superseded": ring_counts["superseded"], "dropped": counts["dropped"],
+            "pending": counts["pending"], "unheeded": unheeded, "invalid": seq_filter.invalid,
+            "out_of_order": seq_filter.dropped_out_of_order, "implausible": seq_filter.implausible,
+            "accepted": seq_filter.accepted, "ring_full_drains": ring_counts["full_drains"]}

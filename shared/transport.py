@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from shared import keys, protocol
+
 TLS_KEY = "transport/link/tls"
 REAL_TIME_QUEUE_BATCHES = 16
 REAL_TIME = {"express": False, "priority": zenoh.Priority.REAL_TIME, "congestion_control": zenoh.CongestionControl.DROP}
@@ -43,12 +45,31 @@ the same queue holds seconds of motion. ``bench/bench_stalled_peer.py`` measures
 latency when the link keeps up, no loss on either link behind a peer stopped for 200 ms."""
 
 
-RING_CAPACITY = 4096
-"""Samples a ``RingSubscriber`` holds: 4 s of a 1 kHz stream, as the publishers' queues hold
-seconds; a loop the host starves for a second (the follower beside its identification on a
-shared two-core host) then loses none. A few hundred bytes a sample."""
-DRAIN_LIMIT = 64
-"""Samples one ``drain`` takes at most, so that a flood costs a tick a bounded time."""
+SIZE_FILTER = [{"id": "nima message size", "flows": ["ingress"], "messages": ["put"], "key_exprs": [f"{keys.PREFIX}/**"],
+                "size_limit": protocol.MAX_MESSAGE_BYTES}]
+"""zenoh's ``low_pass_filter``: a sample on a ``nima/`` key with a payload larger than any valid
+message is dropped as it arrives, in zenoh's own threads, so garbage of any size costs no
+memory in a subscriber's ring and no time in a loop. Before ``--cfg``: overridable."""
+
+MAX_REASSEMBLED_BYTES = 1 << 16
+"""The largest message zenoh reassembles from fragments (its default: 1 GiB): a peer sending
+messages of megabytes would otherwise make a service hold each whole before the size filter
+drops it. Every message of the project's, and of zenoh's own, is far smaller. Before ``--cfg``:
+overridable."""
+
+RING_CAPACITY = 512
+"""Samples a ``RingSubscriber`` holds: half a second of a 1 kHz stream, five times any staleness
+limit (after 0.1 s the follower holds and the leader fades), so a loop the host starved comes
+back to the newest commands and the count of what it missed. Taking a sample out costs 0.5–2 µs
+on a 2-core host, so a drain of a full ring costs at most about 1 ms, whatever the rate it
+filled at."""
+DRAIN_KEEP = 4
+"""Samples one ``drain`` hands on at most, the newest; the older ones it took are superseded.
+Each stream's sender publishes at most one per millisecond (motion, force; models every 10 ms),
+so more waiting at a tick than this is a backlog (the host kept the loop off the CPU) or a
+flood, whose older samples the newest supersede anyway; reading, counting and decoding every one
+(about 40 µs for a motion command on a 2-core host) would let a flood's rate set the tick's
+cost."""
 
 
 class RingSubscriber:
@@ -56,24 +77,45 @@ class RingSubscriber:
     in its own threads without running any Python: a loop drains it at the start of each tick, so
     delivering a sample never takes the GIL from the loop (a callback would, at any moment).
 
-    The ring overflows only when the loop has not drained ``capacity`` samples (a stall of four
-    seconds at 1 kHz, or a flood); the oldest then go, and the receiver's
-    ``shared.status.SeqGaps`` counts them with what the link lost."""
+    A drain empties the ring, and what a tick does with the samples is bounded whatever their
+    rate: only the newest ``keep`` are handed on (read, counted by seq, decoded), the older ones
+    are counted as ``superseded`` and left unread, so a flood costs a tick at most the ring's
+    capacity in cheap takes. Every sample taken is counted here, whoever sent it: ``taken ==
+    superseded + handed on``. The ring itself overflows only when more than ``capacity``
+    samples arrive between two drains (a loop kept off the CPU for half a second at 1 kHz); zenoh
+    then drops the oldest without a count, so a drain that finds the ring full is counted
+    (``full_drains``): some samples may have gone before it."""
 
     def __init__(self, session: zenoh.Session, key: str, capacity: int = RING_CAPACITY) -> None:
         self._subscriber = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         self.capacity = capacity
+        self.taken = 0
+        self.superseded = 0
+        self.full_drains = 0
 
-    def drain(self, on_payload, limit: int = DRAIN_LIMIT) -> int:
-        """Hand at most ``limit`` waiting payloads, oldest first, to ``on_payload(bytes)``."""
-        n = 0
-        while n < limit:
+    def drain(self, on_payload, keep: int = DRAIN_KEEP, on_superseded=None) -> int:
+        """Take every waiting sample, hand the newest ``keep`` payloads, oldest first, to
+        ``on_payload(bytes)``, and count the rest (``on_superseded(n)``, if given, is told how
+        many before the first is handed on). Returns how many were handed on."""
+        samples = []
+        while len(samples) < self.capacity:
             sample = self._subscriber.try_recv()
             if sample is None:
                 break
+            samples.append(sample)
+        self.taken += len(samples)
+        self.full_drains += len(samples) == self.capacity
+        skipped = max(len(samples) - keep, 0)
+        if skipped:
+            self.superseded += skipped
+            if on_superseded is not None:
+                on_superseded(skipped)
+        for sample in samples[skipped:]:
             on_payload(sample.payload.to_bytes())
-            n += 1
-        return n
+        return len(samples) - skipped
+
+    def counts(self) -> dict[str, int]:
+        return {"taken": self.taken, "superseded": self.superseded, "full_drains": self.full_drains}
 
     def undeclare(self) -> None:
         self._subscriber.undeclare()
@@ -168,6 +210,8 @@ def _build(options: ZenohOptions, secure: str | None) -> zenoh.Config:
     # on two cores do that); 16 is the largest that works (from 17 on, zenoh 1.10 opens the session
     # but delivers nothing over the link). Before --cfg: overridable.
     conf.insert_json5("transport/link/tx/queue/size/real_time", str(REAL_TIME_QUEUE_BATCHES))
+    conf.insert_json5("low_pass_filter", json.dumps(SIZE_FILTER))
+    conf.insert_json5("transport/link/rx/max_message_size", str(MAX_REASSEMBLED_BYTES))
     rules = None
     if secure:
         if not options.listen and _effective(conf, "listen/endpoints", options.mode) == \

@@ -43,6 +43,12 @@ def wait_listening(proc: subprocess.Popen, port: int, timeout_s: float = 30.0) -
     raise AssertionError(f"nothing started listening on port {port} within {timeout_s:g} s")
 
 
+def finish_all(*procs: subprocess.Popen, timeout_s: float = 60) -> None:
+    """Wait for each service in turn to end its run by itself, and assert it exited cleanly."""
+    for proc in procs:
+        assert proc.wait(timeout=timeout_s) == 0, proc.stderr.read()
+
+
 def stop_all(*procs: subprocess.Popen | None) -> None:
     for proc in procs:
         if proc is not None and proc.poll() is None:
@@ -71,25 +77,31 @@ def wait_for_rendered_force(recording: Path, above_n: float, hold_s: float = 0.0
 def assert_link_accounted(sent: int, seq: dict, max_lost: float = 0.001) -> dict:
     """Where the ``sent`` messages a sender published on one key (seq 0, 1, …) went, from a
     receiver's ``SeqGaps`` summary: sent before its first sample (the route was not up yet),
-    received, lost on the way (the holes in seq) and sent after its newest (it had stopped
-    listening); returned, with these asserted: they add up to ``sent``, every payload was a
+    received and read, received but superseded unread by newer ones (a backlog after the host
+    kept the loop off the CPU), lost on the way (the other holes in seq) and sent after its
+    newest (it had stopped listening); returned, with these asserted: they add up to ``sent``,
+    every payload was a
     readable message of this sender in order (another sender's on the key would break the order
     or go past its count), something arrived, and at most ``max_lost`` of what did was lost
     (the control streams drop rather than block, and their queue holds seconds of messages)."""
     assert seq["unreadable"] == 0 and seq["seq_not_increasing"] == 0, seq
     assert seq["received"] > 0, seq
-    losses = {"sent": sent, "before_first": seq["seq_first"], "received": seq["received"], "lost": seq["seq_missing"],
+    early = seq.get("superseded_before_first", 0)  # below the first seq read, but received
+    losses = {"sent": sent, "before_first": seq["seq_first"] - early, "received": seq["received"],
+              "superseded": early + seq.get("seq_superseded", 0), "lost": seq["seq_missing"] - seq.get("seq_superseded", 0),
               "after_last": sent - 1 - seq["seq_last"]}
-    assert losses["before_first"] >= 0 and losses["after_last"] >= 0, losses
-    assert sent == losses["before_first"] + losses["received"] + losses["lost"] + losses["after_last"], losses
+    assert losses["before_first"] >= 0 and losses["after_last"] >= 0 and losses["lost"] >= 0, losses
+    assert sent == (losses["before_first"] + losses["received"] + losses["superseded"] + losses["lost"]
+                    + losses["after_last"]), losses
     assert losses["lost"] <= max_lost * losses["received"], (losses, seq["gaps_at"])
     return losses
 
 
 def assert_mailbox_accounted(counts: dict) -> None:
-    """Every payload a service's subscriber received on one key (``link_counts``) was dropped by
-    its mailbox, still in it at the end, left unread while its sender's token was gone, or
+    """Every payload a service's subscriber received on one key (``link_counts``) was superseded
+    by newer ones in a drain, dropped by its mailbox, still in it at the end, left unread while
+    its sender's token was gone, or
     rejected (invalid, out of order, implausibly far ahead) or accepted by the key's sequence
     filter."""
-    assert counts["received"] == (counts["dropped"] + counts["pending"] + counts["unheeded"] + counts["invalid"]
-                                  + counts["out_of_order"] + counts["implausible"] + counts["accepted"]), counts
+    assert counts["received"] == (counts["superseded"] + counts["dropped"] + counts["pending"] + counts["unheeded"]
+                                  + counts["invalid"] + counts["out_of_order"] + counts["implausible"] + counts["accepted"]), counts

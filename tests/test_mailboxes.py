@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 from shared import protocol
 from shared.realtime import Inbox, Latest
 from shared.status import SeqGaps, link_counts
@@ -64,8 +66,11 @@ def test_link_counts_split_what_was_taken_by_the_filters_verdict() -> None:
     for _, payload in inbox.take_all():
         seq_filter.receive(payload, protocol.MotionMsg, now_s=0.0)
     inbox.put(0.0, _motion(4))  # still there at the end
-    assert link_counts(inbox, seq_filter) == {"received": 7, "dropped": 2, "pending": 1, "unheeded": 0, "invalid": 1,
-                                              "out_of_order": 1, "implausible": 1, "accepted": 1}
+    # The ring's own counts: 7 handed to the inbox, 2 more superseded by a drain before them.
+    ring = SimpleNamespace(counts=lambda: {"taken": 9, "superseded": 2, "full_drains": 0})
+    assert link_counts(ring, inbox, seq_filter) == {"received": 9, "superseded": 2, "dropped": 2, "pending": 1, "unheeded": 0,
+                                                    "invalid": 1, "out_of_order": 1, "implausible": 1, "accepted": 1,
+                                                    "ring_full_drains": 0}
 
 
 def test_seq_gaps_report_the_first_and_newest_seq_seen() -> None:

@@ -14,7 +14,7 @@ import time
 import msgpack
 import numpy as np
 import zenoh
-from nimaproc import assert_mailbox_accounted, spawn, stop_all
+from nimaproc import assert_mailbox_accounted, finish_all, spawn, stop_all
 
 from follower.safety import TipLimits
 from nima_app.services_demo import free_port
@@ -80,8 +80,7 @@ def test_services_survive_a_rogue_peer_on_every_key(tmp_path) -> None:
                     sent[kind] += 1
                 step += 1
                 time.sleep(0.002)
-        assert leader.wait(timeout=60) == 0, leader.stderr.read()
-        assert follower.wait(timeout=60) == 0, follower.stderr.read()
+        finish_all(leader, follower)
     finally:
         stop_all(follower, leader)
     f = json.loads((tmp_path / "f.json").read_text())
@@ -99,13 +98,14 @@ def test_services_survive_a_rogue_peer_on_every_key(tmp_path) -> None:
     assert lead["accounting"][force]["accepted"] == 0 and lead["accounting"][force]["invalid"] > 0
     # The follower's motion subscriber received the rogue's samples and the leader's. The leader's
     # come in order and are all accepted, none of the rogue's is (its valid ones replay seqs the
-    # leader passed long ago), so the rejected are the rogue's, but for those of either that the
-    # inbox dropped or still held at the end, or that came while the leader's token was gone
-    # (the follower outlives the leader), which may be of either sender.
+    # leader passed long ago), so the rejected are the rogue's, but for those of either that a
+    # drain superseded, that the inbox dropped or still held at the end, or that came while the
+    # leader's token was gone (the follower outlives the leader), which may be of either sender.
     m = f["accounting"][motion]
     assert m["accepted"] <= lead["sent"][motion][0]
-    unattributed = m["dropped"] + m["pending"] + m["unheeded"]
-    assert m["invalid"] + m["out_of_order"] <= sent["motion"] <= m["invalid"] + m["out_of_order"] + unattributed
+    unattributed = m["superseded"] + m["dropped"] + m["pending"] + m["unheeded"]
+    rejected = m["invalid"] + m["out_of_order"] + m["implausible"]
+    assert rejected <= sent["motion"] <= rejected + unattributed
     assert m["received"] - sent["motion"] <= lead["sent"][motion][0]
     # The leader keeps only the newest sample per tick (a ring of one): a model it never looked at
     # was replaced, not lost. None of the rogue's was accepted: no more models than the follower sent.
@@ -158,9 +158,66 @@ def test_a_replay_across_a_leader_restart_and_a_jump_ahead_are_refused(tmp_path)
     print(f"leaders sent {sent}; the attacker replayed {len(replayed)} and sent 1 jump; the follower {m}")
     assert_mailbox_accounted(m)
     assert len(replayed) >= 300 and m["dropped"] == m["pending"] == m["invalid"] == 0
-    assert m["received"] == sum(sent) + len(replayed) + 1  # loopback, BLOCK: nothing lost on the way
-    assert m["implausible"] >= 1  # the jump
-    # Every attack message refused; of the real ones, only those sent while the first leader's
-    # token was gone (its last few) went unheeded, none was refused.
-    assert refused == len(replayed) + 1, m
-    assert m["accepted"] == sum(sent) - m["unheeded"]
+    attacks = len(replayed) + 1
+    assert m["received"] == sum(sent) + attacks  # loopback, BLOCK: nothing lost on the way
+    # Every attack message refused, but for any a drain superseded unread (a tick that found more
+    # than a few waiting; of either sender); of the real ones, none was refused: all were taken
+    # but for those superseded or sent while the first leader's token was gone (its last few).
+    assert attacks - m["superseded"] <= refused <= attacks, m
+    assert m["accepted"] >= sum(sent) - m["unheeded"] - m["superseded"], m
+
+
+def test_a_flood_costs_each_drain_its_newest_few_and_oversized_payloads_never_arrive(tmp_path) -> None:
+    """A peer floods the motion key as fast as it can with well-formed commands and payloads of
+    100 KiB and 2 MiB. The follower's intake takes every sample out of its ring and counts it,
+    reads only the newest few of each drain (the rest superseded, unread), and never receives a
+    payload larger than a message can be (zenoh's size filter drops them as they arrive, and a
+    message of megabytes is not even reassembled); the arm stays inside its workspace and speed
+    bound throughout."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    follower = spawn("follower", "--listen", endpoint, "--duration-s", "14", "--stats", str(tmp_path / "f.json"),
+                     "--record", str(tmp_path / "f.npz"))
+    leader = spawn("leader", "--connect", endpoint, "--duration-s", "9", "--stats", str(tmp_path / "l.json"))
+    sent = {"valid": 0, "100 KiB": 0, "2 MiB": 0}
+    try:
+        assert leader.stdout.readline().startswith("nima leader: follower found"), leader.stderr.read()
+        blobs = {"100 KiB": b"\x00" * (100 << 10), "2 MiB": b"\x00" * (2 << 20)}
+        with open_session(ZenohOptions(connect=(endpoint,), cfg=("listen/endpoints:[]",))) as rogue:
+            pub = rogue.declare_publisher(keys.motion("left"), congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(1.0)
+            end, seq = time.monotonic() + 3.0, 10**6
+            while time.monotonic() < end:
+                for _ in range(50):
+                    pub.put(protocol.encode(protocol.MotionMsg(seq=seq, stamp_ns=time.time_ns(), pos_m=(0.05, 0.05, -0.05),
+                                                               vel_m_s=(0, 0, 0), quat_wxyz=(1, 0, 0, 0), grip=1.0, clutch=False,
+                                                               held=True)))
+                    seq += 1
+                    sent["valid"] += 1
+                for name, blob in blobs.items():
+                    if sent["valid"] % (500 if name == "2 MiB" else 100) == 0:
+                        pub.put(blob)
+                        sent[name] += 1
+                time.sleep(0.001)
+        finish_all(leader, follower)
+    finally:
+        stop_all(follower, leader)
+    f = json.loads((tmp_path / "f.json").read_text())
+    lead_sent = json.loads((tmp_path / "l.json").read_text())["sent"][keys.motion("left")][0]
+    m = f["accounting"][keys.motion("left")]
+    print(f"the rogue sent {sent}, the leader {lead_sent}; the follower {m}; its motion seq {f['motion_seq']}")
+    assert_mailbox_accounted(m)
+    assert sent["100 KiB"] > 0 and sent["2 MiB"] > 0
+    # BLOCK over loopback: every sample sent arrives, but for the oversized ones, which none does.
+    assert m["received"] == sent["valid"] + lead_sent
+    assert f["motion_seq"]["unreadable"] == 0
+    # Each drain reads its newest few: the flood is mostly superseded, and what was read is what
+    # the seq counter saw, what was superseded it counts as holes.
+    assert m["superseded"] > sent["valid"] / 2
+    assert f["motion_seq"]["received"] == m["received"] - m["superseded"]
+    assert f["motion_seq"]["seq_superseded"] + f["motion_seq"]["superseded_before_first"] == m["superseded"]
+    targets = np.load(tmp_path / "f.npz")["target_m"]
+    moving = targets[np.all(np.isfinite(targets), axis=1)] - np.array(f["home_tip_m"])
+    limits = TipLimits()
+    assert np.all(moving >= np.array(limits.low_m) - 1e-12) and np.all(moving <= np.array(limits.high_m) + 1e-12)
+    steps = np.linalg.norm(np.diff(targets, axis=0), axis=1)
+    assert np.all(steps[np.isfinite(steps)] <= limits.max_speed_m_s / 2000 + 1e-9)  # one sensor sample apart
