@@ -79,10 +79,10 @@ def test_a_command_10_cm_away_is_followed_at_the_speed_limit() -> None:
     cfg = WorldConfig()
     world = SurgicalWorld(cfg, seed=0)
     pipe = FollowerPipeline(FollowerConfig(home_tip_m=cfg.home_tip_m), NominalCompensation(cfg.tool_mass_kg, cfg.trocar))
-    settle, _, _ = _drive(pipe, world, 0.3, (0.0, 0.0, 0.0))  # tare, settle at home
+    settle, _, seq = _drive(pipe, world, 0.3, (0.0, 0.0, 0.0))  # tare, settle at home
     start = settle[-1]
     jump = (0.05, 0.05, 0.05)  # 8.7 cm away, inside the box
-    tips, targets, _ = _drive(pipe, world, 1.5, jump, seq0=1000)
+    tips, targets, _ = _drive(pipe, world, 1.5, jump, seq0=seq)
     steps = np.linalg.norm(np.diff(np.array(targets), axis=0), axis=1)
     dt = 1.0 / cfg.rate_hz
     assert steps.max() <= LIMITS.max_speed_m_s * dt + 1e-12  # the target never jumps
@@ -98,8 +98,8 @@ def test_a_command_outside_the_workspace_stops_at_its_edge() -> None:
     cfg = WorldConfig()
     world = SurgicalWorld(cfg, seed=0)
     pipe = FollowerPipeline(FollowerConfig(home_tip_m=cfg.home_tip_m), NominalCompensation(cfg.tool_mass_kg, cfg.trocar))
-    _drive(pipe, world, 0.3, (0.0, 0.0, 0.0))
-    _, targets, _ = _drive(pipe, world, 0.5, (0.0, 0.0, -0.05), seq0=1000)  # 4 cm into the tissue
+    _, _, seq = _drive(pipe, world, 0.3, (0.0, 0.0, 0.0))
+    _, targets, _ = _drive(pipe, world, 0.5, (0.0, 0.0, -0.05), seq0=seq)  # 4 cm into the tissue
     deepest = min(t[2] for t in targets if t is not None)
     assert deepest == pytest.approx(cfg.home_tip_m[2] + LIMITS.low_m[2], abs=1e-12)
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from nimaproc import spawn, wait_listening
+from nimaproc import run_nima, spawn, wait_listening
 from pki import MAKE_CERTS, attacker_options, holder, make_pki, tls_flags
 from wire_tools import forged_force, forged_model, forged_motion
 
@@ -464,3 +464,15 @@ def test_a_tls_monitor_beside_the_follower_hears_no_motion(pki, tmp_path) -> Non
     assert sent > 300
     assert heard[keys.motion("left")] == 0
     assert heard[keys.impedance("left")] > 0
+
+
+def test_a_watcher_certificate_may_still_stop_the_arm(pki, tmp_path) -> None:
+    """nima estop runs with rules of its own under TLS (it only publishes the stop); a monitor's
+    certificate, which may command nothing, still stops the arm: failing safe."""
+    port = free_port()
+    follower = _follower(pki, port, 8.0, tmp_path / "f.json")
+    stop = run_nima("estop", "--connect", f"tls/localhost:{port}", *tls_flags(pki, "monitor"), "--wait-s", "4")
+    _finish(follower)
+    print(stop.stdout.strip(), stop.stderr.strip())
+    assert stop.returncode == 0, stop.stderr
+    assert json.loads((tmp_path / "f.json").read_text())["estopped"] is True
