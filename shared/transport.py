@@ -159,12 +159,15 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--cfg", metavar="KEY:VALUE", action="append", default=[],
                    help="a configuration change, VALUE in JSON5, e.g. --cfg='transport/unicast/max_links:2' (repeatable)")
     g.add_argument("--multicast-scouting", action="store_true", help="let zenoh find peers by multicast (off by default)")
-    t = parser.add_argument_group("zenoh mutual TLS (all three together; every endpoint must then be tls/, e.g. tls/0.0.0.0:7447)")
+    t = parser.add_argument_group("zenoh mutual TLS (all three together; every endpoint must then be tls/, e.g. tls/0.0.0.0:7447). "
+                                  "TLS set up by these, by --config or by --cfg alike makes the session secure: TLS links only, "
+                                  "no gossip, and the program's access rules by certificate name (docs/security.md)")
     t.add_argument("--tls-ca", metavar="FILE", help="the private CA's certificate (PEM); peers must hold a certificate it issued")
     t.add_argument("--tls-cert", metavar="FILE", help="this service's certificate (PEM), used to listen and to connect")
     t.add_argument("--tls-key", metavar="FILE", help="the private key of --tls-cert (PEM)")
     t.add_argument("--require-tls", action="store_true",
-                   help="refuse to start unless mutual TLS is configured (by --tls-* or --config) and every endpoint is tls/ "
+                   help="refuse to start unless mutual TLS is configured (by --tls-*, --config or --cfg) and every endpoint "
+                        "is tls/: a --config file that does not set it up is an error, not a session in the clear "
                         "(implied by --tls-*)")
 
 
