@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import multiprocessing
 import pickle
+import select
 import time
 
 from follower.model_stream import ModelStream, StreamCounts
@@ -42,6 +43,10 @@ class ModelWorker:
         self._process = ctx.Process(target=_serve, args=(child, config, stamp_ns), name="nima-identification", daemon=True)
         self._process.start()
         child.close()
+        # A poll object made once: Connection.poll builds a selector on every call (tens of µs,
+        # twice a tick), this one is a single syscall.
+        self._readable = select.poll()
+        self._readable.register(self._conn.fileno(), select.POLLIN)
         self.counts = StreamCounts()
         self.submitted = 0
         self.answered = 0
@@ -78,10 +83,12 @@ class ModelWorker:
         return self.answered < self.submitted
 
     def take(self) -> list[tuple[str, bytes]]:
-        """The messages ready to publish, in the order they were made."""
+        """The messages ready to publish, in the order they were made (the worker answers only
+        windows handed over: nothing to look for while none is out; one that died meanwhile is
+        found at the next window's take, 10 ms later)."""
         out = []
         try:
-            while self._conn.poll():
+            while self.busy and self._readable.poll(0):
                 out.extend(self._receive())
         except (EOFError, OSError) as e:
             raise WorkerFailed(f"the identification process went away (exit code {self._process.exitcode})") from e
