@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.small import norm
+
 
 @dataclass(frozen=True)
 class DeadbandConfig:
@@ -84,9 +86,9 @@ class MotionDeadband:
         t0, pos0, vel0, quat0, grip0, clutch0, held0 = self._sent
         if clutch != clutch0 or held != held0 or t - t0 >= cfg.keepalive_s - 1e-9:
             return True
-        if np.linalg.norm(pos - pos0) > cfg.position_m or abs(grip - grip0) > cfg.grip:
+        if norm(pos - pos0) > cfg.position_m or abs(grip - grip0) > cfg.grip:
             return True
-        if np.linalg.norm(vel - vel0) > max(cfg.velocity_fraction * np.linalg.norm(vel0), cfg.velocity_floor_m_s):
+        if norm(vel - vel0) > max(cfg.velocity_fraction * norm(vel0), cfg.velocity_floor_m_s):
             return True
         cos_half = min(abs(float(np.dot(quat, quat0))), 1.0)  # the angle between two unit quaternions
         return 2.0 * math.acos(cos_half) > cfg.angle_rad

@@ -23,6 +23,7 @@ from shared import protocol
 from shared.geometry import matrix_from_quat
 from shared.motion import MotionConfig, MotionTracker
 from shared.nima import MAX_ORDER, FeedbackMethod, ForceRenderer, ImpedanceModel, RenderConfig, leader_basis
+from shared.small import norm
 
 
 @dataclass(frozen=True)
@@ -156,7 +157,7 @@ class LeaderPipeline:
         """
         pos_m, vel_m_s = self._follower_frame(state)
         kin = self.tracker.update(t_s, pos_m)
-        speed = float(np.linalg.norm(vel_m_s))
+        speed = norm(vel_m_s)
         if self.estopped:
             force = np.zeros(3)
         elif self.config.method is FeedbackMethod.DFR:
@@ -168,7 +169,7 @@ class LeaderPipeline:
             force = self.renderer.step(t_s, self.model, t_s - self._model_received_s, basis, speed, state.held)
         self.force_n = force
         self.device_force_n = force if self.mapping is None else self.mapping.map_force(force, self.camera_rot)
-        grip = float(np.clip(state.grip, 0.0, 1.0))
+        grip = min(max(float(state.grip), 0.0), 1.0)
         law = self.model is not None and self.model.memory is not None
         if not self.deadband.should_send(t_s, pos_m, vel_m_s, state.quat_wxyz, grip, not state.held, bool(state.held), law):
             return self.device_force_n, None

@@ -13,6 +13,7 @@ lets go of the handle while the tool still rests on the tissue.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,8 +78,8 @@ class PegTransfer:
             tf = t - self.rest_s
             span = self.free_end_s - self.rest_s
             fade = smootherstep(tf / 0.4) * (1.0 - smootherstep((tf - (span - 0.5)) / 0.5))
-            p[0] = 0.012 * np.sin(2 * np.pi * 0.8 * tf) * fade
-            p[1] = 0.008 * np.sin(2 * np.pi * 0.55 * tf) * fade
+            p[0] = 0.012 * math.sin(2 * math.pi * 0.8 * tf) * fade
+            p[1] = 0.008 * math.sin(2 * math.pi * 0.55 * tf) * fade
             p[2] = SURFACE_Z_M * smootherstep(tf / span)
             return p
         if t < self.carry_start_s:  # press on pad A and grasp
@@ -87,7 +88,7 @@ class PegTransfer:
             s = smootherstep((t - self.carry_start_s) / (self.carry_end_s - self.carry_start_s))
             start = self._press(t - self.free_end_s, x0=0.0, phase=0.0)
             end = self._press(t - self.carry_end_s, x0=self.transfer_x_m, phase=1.3)
-            lift = np.array([0.0, 0.0, 0.012 * np.sin(np.pi * s) ** 2])
+            lift = np.array([0.0, 0.0, 0.012 * math.sin(math.pi * s) ** 2])
             return (1 - s) * start + s * end + lift
         # Press the peg down on pad B, then come to rest in contact before letting go.
         stop_s, still_s = self.release_s - self.settle_s, self.release_s - 0.1
@@ -98,10 +99,10 @@ class PegTransfer:
 
     def _press(self, tc: float, x0: float, phase: float) -> np.ndarray:
         ramp = smootherstep(tc / 0.5)  # zero before the press starts (tc < 0)
-        depth = 0.003 + ramp * (0.007 + 0.004 * np.sin(2 * np.pi * 0.9 * tc + phase) + 0.0015 * np.sin(2 * np.pi * 2.1 * tc))
+        depth = 0.003 + ramp * (0.007 + 0.004 * math.sin(2 * math.pi * 0.9 * tc + phase) + 0.0015 * math.sin(2 * math.pi * 2.1 * tc))
         return np.array([
-            x0 + ramp * 0.004 * np.sin(2 * np.pi * 0.6 * tc + phase),
-            ramp * 0.003 * np.sin(2 * np.pi * 0.45 * tc + 1.0 + phase),
+            x0 + ramp * 0.004 * math.sin(2 * math.pi * 0.6 * tc + phase),
+            ramp * 0.003 * math.sin(2 * math.pi * 0.45 * tc + 1.0 + phase),
             SURFACE_Z_M + 0.003 - depth,
         ])
 

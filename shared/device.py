@@ -13,6 +13,8 @@ from typing import Self
 
 import numpy as np
 
+from shared.small import all_finite
+
 
 class DeviceBase:
     def connect(self) -> None:  # pragma: no cover - every device overrides it
@@ -40,7 +42,7 @@ def frozen_array(value: object, shape: tuple[int, ...], name: str, dtype: type =
     array = np.array(value, dtype=dtype)
     if array.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
-    if dtype is float and not np.all(np.isfinite(array)):
+    if dtype is float and not all_finite(array):
         raise ValueError(f"{name} must be finite, got {array}")
     array.flags.writeable = False
     return array

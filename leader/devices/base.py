@@ -18,6 +18,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from shared.device import DeviceBase, frozen_array  # noqa: F401 - DeviceBase: the leader's devices take it from here
+from shared.small import all_finite, norm
 
 QUAT_NORM_TOLERANCE = 1e-6
 """How far |q| may be from 1: SDK quaternions come from rotation matrices in float64."""
@@ -47,7 +48,7 @@ class DeviceState:
         object.__setattr__(self, "pos_m", frozen_array(self.pos_m, (3,), "pos_m"))
         object.__setattr__(self, "vel_m_s", frozen_array(self.vel_m_s, (3,), "vel_m_s"))
         quat = frozen_array(self.quat_wxyz, (4,), "quat_wxyz")
-        if abs(float(np.linalg.norm(quat)) - 1.0) > QUAT_NORM_TOLERANCE:
+        if abs(norm(quat) - 1.0) > QUAT_NORM_TOLERANCE:
             raise ValueError(f"quat_wxyz must be a unit quaternion, got |q| = {np.linalg.norm(quat)}")
         object.__setattr__(self, "quat_wxyz", quat)
         if not 0.0 <= self.grip <= 1.0:
@@ -87,7 +88,7 @@ def safe_force(force_n: np.ndarray, max_force_n: float) -> np.ndarray:
     force = np.array(force_n, dtype=float)
     if force.shape != (3,):
         raise ValueError(f"force_n must have shape (3,), got {force.shape}")
-    if not np.all(np.isfinite(force)):
+    if not all_finite(force):
         return np.zeros(3)
     norm = math.hypot(*force.tolist())  # no overflow for huge finite components, unlike sqrt(f·f)
     return force * (max_force_n / norm) if norm > max_force_n else force
