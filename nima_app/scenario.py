@@ -26,10 +26,14 @@ SURFACE_Z_M = -0.010
 
 def intended_motion(position, t_s: float, holding: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
     """(position, velocity, acceleration, holding) at ``t_s`` of a scripted ``position(t)``,
-    the derivatives by central differences."""
+    which gives the three coordinates, the derivatives by central differences. In plain floats:
+    the simulated hand asks twice a tick, and numpy on 3-vectors costs more in calls than in
+    arithmetic (the same operations in the same order, so the same numbers)."""
     h = 1e-4
     p0, p1, p2 = position(t_s - h), position(t_s), position(t_s + h)
-    return p1, (p2 - p0) / (2 * h), (p2 - 2 * p1 + p0) / (h * h), holding
+    vel = [(b - a) / (2 * h) for a, b in zip(p0, p2)]
+    acc = [(c - 2 * b + a) / (h * h) for a, b, c in zip(p0, p1, p2)]
+    return np.array(p1, dtype=float), np.array(vel), np.array(acc), holding
 
 
 @dataclass(frozen=True)
@@ -70,45 +74,43 @@ class PegTransfer:
 
     def position(self, t_s: float) -> np.ndarray:
         """The intended handle position [m] at t."""
+        return np.array(self._xyz(t_s))
+
+    def _xyz(self, t_s: float) -> tuple[float, float, float]:
         t = float(t_s)
-        p = np.zeros(3)
         if t < self.rest_s:
-            return p
+            return (0.0, 0.0, 0.0)
         if t < self.free_end_s:  # sweep above the board, then come down over pole A
             tf = t - self.rest_s
             span = self.free_end_s - self.rest_s
             fade = smootherstep(tf / 0.4) * (1.0 - smootherstep((tf - (span - 0.5)) / 0.5))
-            p[0] = 0.012 * math.sin(2 * math.pi * 0.8 * tf) * fade
-            p[1] = 0.008 * math.sin(2 * math.pi * 0.55 * tf) * fade
-            p[2] = SURFACE_Z_M * smootherstep(tf / span)
-            return p
+            return (0.012 * math.sin(2 * math.pi * 0.8 * tf) * fade, 0.008 * math.sin(2 * math.pi * 0.55 * tf) * fade,
+                    SURFACE_Z_M * smootherstep(tf / span))
         if t < self.carry_start_s:  # press on pad A and grasp
             return self._press(t - self.free_end_s, x0=0.0, phase=0.0)
         if t < self.carry_end_s:  # lift and carry to pole B, blending one pressing motion into the next
             s = smootherstep((t - self.carry_start_s) / (self.carry_end_s - self.carry_start_s))
             start = self._press(t - self.free_end_s, x0=0.0, phase=0.0)
             end = self._press(t - self.carry_end_s, x0=self.transfer_x_m, phase=1.3)
-            lift = np.array([0.0, 0.0, 0.012 * math.sin(math.pi * s) ** 2])
-            return (1 - s) * start + s * end + lift
+            lift = (0.0, 0.0, 0.012 * math.sin(math.pi * s) ** 2)
+            return tuple((1 - s) * a + s * b + c for a, b, c in zip(start, end, lift))
         # Press the peg down on pad B, then come to rest in contact before letting go.
         stop_s, still_s = self.release_s - self.settle_s, self.release_s - 0.1
         w = smootherstep((t - stop_s) / (still_s - stop_s))
         moving = self._press(min(t, self.release_s) - self.carry_end_s, x0=self.transfer_x_m, phase=1.3)
         resting = self._press(stop_s - self.carry_end_s, x0=self.transfer_x_m, phase=1.3)
-        return (1 - w) * moving + w * resting
+        return tuple((1 - w) * a + w * b for a, b in zip(moving, resting))
 
-    def _press(self, tc: float, x0: float, phase: float) -> np.ndarray:
+    def _press(self, tc: float, x0: float, phase: float) -> tuple[float, float, float]:
         ramp = smootherstep(tc / 0.5)  # zero before the press starts (tc < 0)
         depth = 0.003 + ramp * (0.007 + 0.004 * math.sin(2 * math.pi * 0.9 * tc + phase) + 0.0015 * math.sin(2 * math.pi * 2.1 * tc))
-        return np.array([
-            x0 + ramp * 0.004 * math.sin(2 * math.pi * 0.6 * tc + phase),
-            ramp * 0.003 * math.sin(2 * math.pi * 0.45 * tc + 1.0 + phase),
-            SURFACE_Z_M + 0.003 - depth,
-        ])
+        return (x0 + ramp * 0.004 * math.sin(2 * math.pi * 0.6 * tc + phase),
+                ramp * 0.003 * math.sin(2 * math.pi * 0.45 * tc + 1.0 + phase),
+                SURFACE_Z_M + 0.003 - depth)
 
     def path(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
         """(position, velocity, acceleration, holding) for the simulated hand."""
-        return intended_motion(self.position, t_s, self.holding(t_s))
+        return intended_motion(self._xyz, t_s, self.holding(t_s))
 
 
 @dataclass(frozen=True)
