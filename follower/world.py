@@ -45,6 +45,7 @@ import numpy as np
 
 from follower.tissues import HuntCrossleyTissue, TissueLaw, tissue_from_table
 from follower.trocar import TROCAR_LAWS, SealTrocar, TrocarFriction
+from shared.small import norm
 
 PHASES = ("free", "contact", "hold", "released")
 GRAVITY_M_S2 = np.array([0.0, 0.0, -9.81])
@@ -255,7 +256,7 @@ class SurgicalWorld:
     def shaft_axis(self) -> np.ndarray:
         """Unit vector along the shaft from the tip out through the trocar."""
         d = self.rcm_m - self.robot.tip_pos_m
-        return d / np.linalg.norm(d)
+        return d / norm(d)
 
     def sensor_rotation(self) -> np.ndarray:
         from shared.geometry import frame_with_z_axis
@@ -294,7 +295,7 @@ class SurgicalWorld:
             tip = tip + self.config.peg_mass_kg * GRAVITY_M_S2
         self.tip_force_n = tip
         out = self.rcm_m - pos
-        depth = float(np.linalg.norm(out))
+        depth = norm(out)
         axis = out / depth
         tilt = math.acos(min(1.0, max(-1.0, float(axis[2]))))  # the trocar's axis is the world's z
         self.trocar_force_n = self.trocar.step(axis, vel, depth, tilt, self.dt_s)

@@ -29,7 +29,9 @@ def quat_from_matrix(rot: np.ndarray) -> np.ndarray:
 
 
 def matrix_from_quat(quat_wxyz: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.asarray(quat_wxyz, dtype=float) / np.linalg.norm(quat_wxyz)
+    q = np.asarray(quat_wxyz, dtype=float)
+    n = math.sqrt(q.dot(q))  # np.linalg.norm's own arithmetic, without its overhead (twice a sample)
+    w, x, y, z = (c / n for c in q.tolist())
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],

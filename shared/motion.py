@@ -67,26 +67,30 @@ class Differentiator:
     def __init__(self, cutoff_hz: float) -> None:
         self._omega = 2.0 * math.pi * cutoff_hz
         self._t: float | None = None
-        self._p = np.zeros(3)
-        self._v = np.zeros(3)
-        self._a = np.zeros(3)
+        self._p = [0.0, 0.0, 0.0]
+        self._v = [0.0, 0.0, 0.0]
+        self._a = [0.0, 0.0, 0.0]
 
     def update(self, t_s: float, pos_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Feed one sample; returns (velocity m/s, acceleration m/s²) after it."""
-        pos_m = np.asarray(pos_m, dtype=float)
+        """Feed one sample; returns (velocity m/s, acceleration m/s²) after it.
+
+        In plain floats, component by component: the same operations in the same order as on
+        3-vectors, so the same numbers, without numpy's overhead (twice a sample at 2 kHz)."""
+        p = np.asarray(pos_m, dtype=float).tolist()
         if self._t is None:
-            self._t, self._p = t_s, pos_m.copy()
-            return self._v.copy(), self._a.copy()
+            self._t, self._p = t_s, p
+            return np.array(self._v), np.array(self._a)
         dt = t_s - self._t
         if dt <= 0.0:
             # A repeated or out-of-order stamp carries no derivative information.
-            return self._v.copy(), self._a.copy()
+            return np.array(self._v), np.array(self._a)
         alpha = 1.0 - math.exp(-self._omega * dt)
-        v_new = self._v + alpha * ((pos_m - self._p) / dt - self._v)
-        self._a = self._a + alpha * ((v_new - self._v) / dt - self._a)
+        v_old, p_old = self._v, self._p
+        v_new = [v + alpha * ((x - x0) / dt - v) for x, x0, v in zip(p, p_old, v_old)]
+        self._a = [a + alpha * ((vn - v) / dt - a) for a, vn, v in zip(self._a, v_new, v_old)]
         self._v = v_new
-        self._t, self._p = t_s, pos_m.copy()
-        return self._v.copy(), self._a.copy()
+        self._t, self._p = t_s, p
+        return np.array(self._v), np.array(self._a)
 
 
 def kinematics(t_s: np.ndarray, pos_m: np.ndarray, cutoff_hz: float) -> np.ndarray:

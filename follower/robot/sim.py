@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.small import norm
+
 
 @dataclass(frozen=True)
 class SimRobotConfig:
@@ -48,7 +50,7 @@ class SimRobot:
         else:
             acc = omega * omega * (target - self.tip_pos_m) - 2.0 * omega * self.tip_vel_m_s
         vel = self.tip_vel_m_s + acc * dt_s
-        speed = float(np.linalg.norm(vel))
+        speed = norm(vel)
         if speed > self.config.max_speed_m_s:
             vel *= self.config.max_speed_m_s / speed
         self.tip_vel_m_s = vel
