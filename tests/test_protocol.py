@@ -1020,3 +1020,17 @@ def test_a_law_book_completes_a_model_naming_the_law_it_holds_and_no_other() -> 
     assert book.complete(naming(13, 10)) is None
     with pytest.raises(ValueError, match="LawBook"):
         p.impedance_model(naming(13, 10))
+
+
+@FAST
+@given(st.lists(st.one_of(st.floats(width=16), st.floats(width=32), st.floats(), st.integers(-70000, 70000), st.booleans()),
+                min_size=1, max_size=8),
+       st.sampled_from(["f32", "f16", "f16-", "f16+"]), st.floats(0.0, 70000.0), st.booleans())
+def test_the_exact_block_path_gives_the_per_element_values(items, precision, bound, lo_open) -> None:
+    """The fast path for decoded blocks returns what ``_real`` returns element by element, or
+    None (leaving them to it): never another value, never a value ``_real`` would refuse."""
+    fast = p._exact_block(items, -bound, bound, precision, lo_open)
+    if fast is None:
+        return
+    assert fast == tuple(p._real("x", x, -bound, bound, lo_open=lo_open, precision=precision) for x in items)
+    assert all(type(x) is float for x in fast)
