@@ -21,7 +21,7 @@ from leader.mapping import VIEW_TO_CAMERA, HandEyeConfig, HandEyeMapping
 from leader.motion_deadband import DeadbandConfig, MotionDeadband
 from shared import protocol
 from shared.geometry import matrix_from_quat
-from shared.motion import MotionConfig, MotionTracker
+from shared.motion import MotionConfig, MotionDefinition, MotionTracker
 from shared.nima import MAX_ORDER, FeedbackMethod, ForceRenderer, ImpedanceModel, RenderConfig, leader_basis
 from shared.small import norm
 
@@ -68,7 +68,7 @@ class LeaderPipeline:
         self.order_histogram = [0] * MAX_ORDER
         """How often each order N = 1 … 5 was in an accepted model, per axis (the status')."""
         self.renderer = ForceRenderer(config.render)
-        self.tracker = MotionTracker(config.motion)
+        self.tracker = MotionTracker(config.motion, keep_history=True)  # a model may name either definition
         self.impedance_filter = protocol.SequenceFilter()
         self.laws = protocol.LawBook()
         """The last long-memory law received in full, for models that name it (``law_seq``)."""
@@ -165,7 +165,8 @@ class LeaderPipeline:
         elif self.model is None:
             force = self.renderer.step(t_s, None, np.inf, kin, speed, state.held)
         else:
-            basis = leader_basis(self.model, kin, self.tracker.increment())
+            increment = self.tracker.increment() if self.model.motion_def is MotionDefinition.INCREMENT else None
+            basis = leader_basis(self.model, kin, increment)
             force = self.renderer.step(t_s, self.model, t_s - self._model_received_s, basis, speed, state.held)
         self.force_n = force
         self.device_force_n = force if self.mapping is None else self.mapping.map_force(force, self.camera_rot)

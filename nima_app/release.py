@@ -44,7 +44,7 @@ def simulate_release(model: ImpedanceModel, pos_m: np.ndarray, vel_m_s: np.ndarr
         raise ValueError(f"unknown release mode {mode!r}")
     release = release or ReleaseConfig()
     renderer = ForceRenderer(RenderConfig(gate=Gate.VELOCITY if mode == "velocity" else Gate.PRESENCE))
-    tracker = MotionTracker(motion or MotionConfig(definition=model.motion_def, increment_s=model.increment_s))
+    tracker = MotionTracker(motion or MotionConfig(definition=model.motion_def, increment_s=model.increment_s), keep_history=True)
     detector = ReleaseDetector(release)
     dt = 1.0 / RATE_HZ
     p, v = np.array(pos_m, dtype=float), np.array(vel_m_s, dtype=float)

@@ -145,10 +145,14 @@ class MotionTracker:
     ``increment`` basis, and ``anchored_basis`` the ``contact_onset`` one for a given anchor.
     """
 
-    def __init__(self, config: MotionConfig) -> None:
+    def __init__(self, config: MotionConfig, keep_history: bool | None = None) -> None:
+        """``keep_history``: keep the samples ``increment`` looks back on (default: only for the
+        ``increment`` definition, the one ``unanchored_basis`` needs them for; a leader, which
+        renders whichever definition a model names, keeps them)."""
         self.config = config
         self._diff = Differentiator(config.diff_cutoff_hz)
-        self._history = KinematicsHistory(config.increment_s)
+        keep = config.definition is MotionDefinition.INCREMENT if keep_history is None else keep_history
+        self._history = KinematicsHistory(config.increment_s) if keep else None
         self._t: float | None = None
         self._kin = np.zeros((3, 3))
 
@@ -158,7 +162,8 @@ class MotionTracker:
         kin[0], kin[1], kin[2] = pos_m, v, a
         self._kin = kin
         self._t = t_s
-        self._history.push(t_s, self._kin)
+        if self._history is not None:
+            self._history.push(t_s, self._kin)
         return self._kin.copy()
 
     @property
@@ -169,6 +174,8 @@ class MotionTracker:
         """(p, ṗ, p̈) now minus ``increment_s`` ago: the ``increment`` basis, (3, 3)."""
         if self._t is None:
             return np.zeros((3, 3))
+        if self._history is None:
+            raise RuntimeError("this tracker keeps no history (keep_history=False): it has no increment")
         return self._kin - self._history.at(self._t - self.config.increment_s)
 
     def unanchored_basis(self) -> np.ndarray:

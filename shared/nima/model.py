@@ -143,11 +143,11 @@ def evaluate_layers(model: ImpedanceModel, basis: np.ndarray) -> tuple[list[floa
     return out, [law[i] if i == normal else gate * law[i] for i in range(N_AXES)]
 
 
-def leader_basis(model: ImpedanceModel, kinematics: np.ndarray, increment_basis: np.ndarray) -> np.ndarray:
+def leader_basis(model: ImpedanceModel, kinematics: np.ndarray, increment_basis: np.ndarray | None) -> np.ndarray:
     """The leader's (u, u̇, ü) for this model's motion definition.
 
     ``kinematics`` is the device's (p, ṗ, p̈) now; ``increment_basis`` its (p, ṗ, p̈) now minus
-    ``increment_s`` ago. Both (3, 3).
+    ``increment_s`` ago. Both (3, 3); the latter is read only for an ``increment`` model.
     """
     if model.motion_def is MotionDefinition.INCREMENT:
         return np.asarray(increment_basis, dtype=float)
