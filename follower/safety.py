@@ -50,14 +50,16 @@ def bounded_target(previous_m: np.ndarray, requested_m: np.ndarray, dt_s: float,
     """The next target: ``requested_m`` clipped to the box, then at most ``max_speed · dt``
     from ``previous_m`` (itself pulled into the box first). Returns it and whether it differs
     from the request. A non-finite request holds the previous target."""
-    low, high = limits.low, limits.high  # per sample at 2 kHz: no conversions, no ufunc dispatch chains
-    previous = np.minimum(np.maximum(np.asarray(previous_m, dtype=float), low), high)
-    requested = np.asarray(requested_m, dtype=float)
+    # Per sample at 2 kHz, so in plain floats: the same operations per component as numpy's
+    # minimum/maximum and elementwise arithmetic on 3-vectors, without their call overhead.
+    low, high = limits.low.tolist(), limits.high.tolist()
+    previous = [min(max(p, lo), hi) for p, lo, hi in zip(np.asarray(previous_m, dtype=float).tolist(), low, high)]
+    requested = np.asarray(requested_m, dtype=float).tolist()
     if not math.isfinite(requested[0] + requested[1] + requested[2]):
-        return previous, True
-    goal = np.minimum(np.maximum(requested, low), high)
-    step = goal - previous
+        return np.array(previous), True
+    goal = [min(max(r, lo), hi) for r, lo, hi in zip(requested, low, high)]
+    step = [g - p for g, p in zip(goal, previous)]
     distance = math.sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2])
     reach = limits.max_speed_m_s * max(float(dt_s), 0.0)
-    target = goal if distance <= reach else previous + step * (reach / distance)
-    return target, not (target[0] == requested[0] and target[1] == requested[1] and target[2] == requested[2])
+    target = goal if distance <= reach else [p + d * (reach / distance) for p, d in zip(previous, step)]
+    return np.array(target), target != requested
