@@ -175,6 +175,10 @@ def _real(name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False,
 
 def _array(name: str, value: Any, length: int) -> Sequence[Any]:
     """Check that ``value`` is a flat array of ``length`` items (list, tuple or 1-D ndarray)."""
+    if type(value) is tuple or type(value) is list:  # the common case, before the ABC checks below
+        if len(value) != length:
+            raise ProtocolError(f"{name}: expected {length} elements, got {len(value)}")
+        return value
     if isinstance(value, np.ndarray):
         if value.ndim != 1:
             raise ProtocolError(f"{name}: expected a 1-D array, got shape {value.shape}")
@@ -318,7 +322,8 @@ class MotionMsg(Message):
         _set(self, "pos_m", _vector("pos_m", self.pos_m, 3, MAX_POS_M))
         _set(self, "vel_m_s", _vector("vel_m_s", self.vel_m_s, 3, MAX_VEL_M_S))
         quat = _vector("quat_wxyz", self.quat_wxyz, 4, 1.0 + QUAT_NORM_TOL)
-        norm = math.sqrt(sum(q * q for q in quat))
+        w, x, y, z = quat
+        norm = math.sqrt(w * w + x * x + y * y + z * z)  # sum()'s order, without a generator
         if abs(norm - 1.0) > QUAT_NORM_TOL:
             raise ProtocolError(f"quat_wxyz: norm {norm} is not within {QUAT_NORM_TOL} of 1")
         _set(self, "quat_wxyz", quat)
