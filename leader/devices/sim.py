@@ -136,15 +136,20 @@ class SimOperatorHand:
         handle's mass and drag, and the handle follows the path to within about a millimetre at
         hand-like speeds. What the spring stretches beyond that is the rendered force the
         operator feels and resists."""
+        return np.array(self.push_n(t_s, pos_m, vel_m_s))
+
+    def push_n(self, t_s: float, pos_m, vel_m_s) -> list[float]:
+        """``force_on_handle`` as three floats, computed component by component in the same order
+        (the handle's physics runs it every sub-step)."""
         pos_int, vel_int, acc_int, holding = self.intended(t_s)
         if not holding:
-            return np.zeros(3)
+            return [0.0, 0.0, 0.0]
         cfg = self.config
-        return (
-            cfg.stiffness_n_m * (pos_int - np.asarray(pos_m, dtype=float))
-            + cfg.damping_n_s_m * (vel_int - np.asarray(vel_m_s, dtype=float))
-            + cfg.mass_kg * acc_int
-        )
+        k, b, m = cfg.stiffness_n_m, cfg.damping_n_s_m, cfg.mass_kg
+        pos = pos_m.tolist() if isinstance(pos_m, np.ndarray) else [float(x) for x in pos_m]
+        vel = vel_m_s.tolist() if isinstance(vel_m_s, np.ndarray) else [float(v) for v in vel_m_s]
+        return [k * (pi - p) + b * (vi - v) + m * ai
+                for pi, p, vi, v, ai in zip(pos_int.tolist(), pos, vel_int.tolist(), vel, acc_int.tolist())]
 
 
 def in_workspace(pos_m: np.ndarray, radius_m: float, height_m: float, tol_m: float = 0.0) -> bool:
@@ -289,14 +294,23 @@ class SimHapticDevice(DeviceBase):
             return
         n = max(1, math.ceil(dt / cfg.max_substep_s - 1e-9))  # 1 ms / 0.5 ms is 2, not 3
         h = dt / n
-        pos, vel, start = self._pos, self._vel, self._t_s
+        # In plain floats, component by component: the same operations as on 3-vectors (the
+        # simulated hand runs every tick, and numpy on 3-vectors costs more in calls than in
+        # arithmetic); only a sub-step that reaches the workspace's edge goes through numpy.
+        pos, vel, start = self._pos.tolist(), self._vel.tolist(), self._t_s
+        applied, drag = self._force.tolist(), cfg.drag_n_s_m
+        hand = self.hand
         for k in range(n):
             t = start + k * h
-            mass = cfg.handle_mass_kg + self.hand.mass_kg(t)
-            force = self._force + self.hand.force_on_handle(t, pos, vel) - cfg.drag_n_s_m * vel
-            vel = vel + (h / mass) * force
-            pos = pos + h * vel
-            pos, vel = constrain_to_workspace(pos, vel, cfg.workspace_radius_m, cfg.workspace_height_m)
+            mass = cfg.handle_mass_kg + hand.mass_kg(t)
+            pushed = hand.push_n(t, pos, vel)
+            force = [a + b - drag * v for a, b, v in zip(applied, pushed, vel)]
+            vel = [v + (h / mass) * f for v, f in zip(vel, force)]
+            pos = [x + h * v for x, v in zip(pos, vel)]
+            if math.hypot(pos[0], pos[1]) > cfg.workspace_radius_m or abs(pos[2]) > cfg.workspace_height_m / 2:
+                pos, vel = (a.tolist() for a in constrain_to_workspace(np.array(pos), np.array(vel), cfg.workspace_radius_m,
+                                                                      cfg.workspace_height_m))
+        pos, vel = np.array(pos), np.array(vel)
         # Rounded to the nanosecond: a running sum of 1 ms steps must not drift behind the
         # clock of whoever drives the device (a release at 8.0 s happens at the 8000th step).
         self._pos, self._vel, self._t_s = pos, vel, round(start + dt, 9)
