@@ -43,15 +43,19 @@ class SimRobot:
         self._target = None if target_tip_m is None else np.array(target_tip_m, dtype=float)
 
     def step(self, dt_s: float) -> None:
+        # In plain floats, component by component: the same operations as on 3-vectors, at 2 kHz
+        # without numpy's call overhead; the speed is numpy's own norm of the new velocity.
         omega = 2.0 * math.pi * self.config.bandwidth_hz
-        target = self.tip_pos_m if self._target is None else self._target
+        pos, vel0 = self.tip_pos_m.tolist(), self.tip_vel_m_s.tolist()
+        damping = 2.0 * omega
         if self._target is None:
-            acc = -2.0 * omega * self.tip_vel_m_s  # brake to a hold
+            acc = [-damping * v for v in vel0]  # brake to a hold
         else:
-            acc = omega * omega * (target - self.tip_pos_m) - 2.0 * omega * self.tip_vel_m_s
-        vel = self.tip_vel_m_s + acc * dt_s
+            stiffness = omega * omega
+            acc = [stiffness * (g - x) - damping * v for g, x, v in zip(self._target.tolist(), pos, vel0)]
+        vel = np.array([v + a * dt_s for v, a in zip(vel0, acc)])
         speed = norm(vel)
         if speed > self.config.max_speed_m_s:
             vel *= self.config.max_speed_m_s / speed
         self.tip_vel_m_s = vel
-        self.tip_pos_m = self.tip_pos_m + vel * dt_s
+        self.tip_pos_m = np.array([x + v * dt_s for x, v in zip(pos, vel.tolist())])
