@@ -218,7 +218,7 @@ def _exact_block(items: Sequence[Any], lo: float, hi: float, precision: str, lo_
                 return None
         except OverflowError:
             return None
-        if not lo_w <= x <= hi_w or (lo_open and x == lo_w):
+        if not lo_w <= x <= hi_w or (lo_open and x == lo_w) or x - x != 0.0:  # a bound may round to inf
             return None
         out.append(x)
     return tuple(out)

@@ -22,7 +22,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from shared import protocol as p
@@ -1026,6 +1026,7 @@ def test_a_law_book_completes_a_model_naming_the_law_it_holds_and_no_other() -> 
 @given(st.lists(st.one_of(st.floats(width=16), st.floats(width=32), st.floats(), st.integers(-70000, 70000), st.booleans()),
                 min_size=1, max_size=8),
        st.sampled_from(["f32", "f16", "f16-", "f16+"]), st.floats(0.0, 70000.0), st.booleans())
+@example([math.inf], "f16", 65520.0, False)  # a bound that rounds to inf at f16 still refuses inf
 def test_the_exact_block_path_gives_the_per_element_values(items, precision, bound, lo_open) -> None:
     """The fast path for decoded blocks returns what ``_real`` returns element by element, or
     None (leaving them to it): never another value, never a value ``_real`` would refuse."""
