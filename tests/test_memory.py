@@ -251,3 +251,66 @@ def test_an_unchanged_law_is_not_felt_without_comparing_it() -> None:
 
     model = _identified("nima+memory")
     assert laws_differ(model, model) is False
+
+
+def test_the_residual_reuses_rows_only_while_the_law_is_the_same() -> None:
+    """The window fits f − g over its rows; rows computed with the same law at the last
+    identification are reused. At every identification, across contacts beginning and ending
+    and laws solved again, the reused offset is the full recomputation's, bit for bit, and
+    ``law_force_batch`` gives a row the same alone as among others."""
+    t, kin, force = press(np.array([0.002, 0.004, 0.003]))
+    ident = ContactModelIdentifier(IdentifyConfig(model="nima+memory"))
+    reused = 0
+    for start in range(0, len(t), 20):
+        ident.add_batch(t[start:start + 20], kin[start:start + 20], force[start:start + 20])
+        law = ident.memory.law()
+        before = ident._offset
+        offset = ident._law_offset(law)
+        motion = ident.window.window_motion()
+        full = law_force_batch(law, motion[:, 0, :], motion[:, 1, :])
+        assert offset.tobytes() == full.tobytes()
+        reused += before is not None and before[0] is law
+        if len(motion) > 3:
+            assert law_force_batch(law, motion[-3:, 0, :], motion[-3:, 1, :]).tobytes() == full[-3:].tobytes()
+        ident.window.identify(offset_n=offset)
+    assert reused >= 20  # the cache was exercised, not only the full path
+
+
+@pytest.mark.parametrize("damping", [True, False])
+def test_the_banded_statistics_are_the_dense_designs(damping: bool) -> None:
+    """The law's statistics, accumulated only on the columns each batch touches, are the dense
+    design's Σ w·rowᵀrow and Σ w·row·f: hat weights of u_i on the knots, the same times −u̇_i,
+    u_i·u_j in mm² and u_j in mm for j ≠ i, each sample weighed exp(−age/τ)."""
+    from shared.nima.contact import ContactDetector
+
+    t, kin, force = press(np.array([0.004]))
+    kin = kin.copy()
+    kin[:, 0, 0] = 0.003 * np.sin(7 * t)  # some lateral motion, so the coupling columns are not zero
+    kin[:, 1, 0] = 0.021 * np.cos(7 * t)
+    force[:, 0] = 0.2 * np.sin(5 * t)
+    cfg = MemoryConfig(damping=damping)
+    ident = MemoryIdentifier(cfg)
+    for start in range(0, len(t), 20):
+        ident.add_batch(t[start:start + 20], kin[start:start + 20], force[start:start + 20])
+    began = next(i for i, touching in ContactDetector(cfg.contact_on_n, cfg.contact_off_n).transitions(t, force) if touching)
+    k_knots, h = cfg.knots, cfg.knot_spacing_m
+    width = (2 * k_knots if damping else k_knots) + 6
+    u = kin[began:, 0, :] - kin[began, 0]
+    du = kin[began:, 1, :] / 0.01
+    w = np.exp(-(t[-1] - t[began:]) / cfg.forgetting_s)
+    for i in range(3):
+        rows = np.zeros((len(u), width))
+        x = np.clip((u[:, i] + (k_knots // 2) * h) / h, 0.0, k_knots - 1 - 1e-9)
+        k = np.floor(x).astype(int)
+        rows[np.arange(len(u)), k] = 1.0 - (x - k)
+        rows[np.arange(len(u)), k + 1] = x - k
+        if damping:
+            rows[:, k_knots:2 * k_knots] = -rows[:, :k_knots] * du[:, i, None]
+        rows[:, -6:-3] = u[:, i, None] * u / 1e-6
+        rows[:, -3:] = u / 1e-3
+        rows[:, width - 6 + i] = rows[:, width - 3 + i] = 0.0
+        ref_gram = (rows * w[:, None]).T @ rows
+        ref_cross = (rows * w[:, None]).T @ force[began:, i]
+        assert np.abs(ref_gram[-6:, -6:]).max() > 0 and (i == 1 or np.count_nonzero(ref_gram[:k_knots, :k_knots]) > 8)
+        assert np.allclose(ident._gram[i], ref_gram, rtol=1e-9, atol=1e-12 * np.abs(ref_gram).max())
+        assert np.allclose(ident._cross[i], ref_cross, rtol=1e-9, atol=1e-12 * np.abs(ref_cross).max())

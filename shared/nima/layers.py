@@ -37,6 +37,9 @@ class ContactModelIdentifier:
                              "the long-memory law is a function of the indentation since contact onset")
         self.window = Identifier(self.config, self.motion_def, increment_s)
         self.memory = MemoryIdentifier(self.config.memory) if self.kind is not ModelKind.NIMA else None
+        self._offset: tuple[object, int, np.ndarray] | None = None
+        """(law, index of the first row, the law's force on the window's rows) of the last
+        identification: while the law is the same object, only the rows added since are new."""
 
     @property
     def reference_pos_m(self) -> np.ndarray:
@@ -62,7 +65,24 @@ class ContactModelIdentifier:
         law = self.memory.law()
         if self.kind is ModelKind.MEMORY:  # the window only keeps the anchor and the time
             return replace(self.window.zero_model(), memory=law), {}
-        motion = self.window.window_motion()
-        offset = law_force_batch(law, motion[:, 0, :], motion[:, 1, :])
-        model, info = self.window.identify(offset_n=offset)
+        model, info = self.window.identify(offset_n=self._law_offset(law))
         return replace(model, memory=law), info
+
+    def _law_offset(self, law) -> np.ndarray:
+        """The law's force on every window row, oldest first. ``law_force_batch`` computes a
+        row the same whatever rows are beside it, so rows the last identification already
+        computed with this same law are taken from it: a law is solved every 20 ms, a model
+        made every 10 ms, and the window's 600 rows gain only 20 between two models."""
+        motion = self.window.window_motion()
+        first = self.window.first_sample_index
+        cached = self._offset
+        if cached is not None and cached[0] is law and cached[1] <= first:
+            old = cached[2][first - cached[1]:]
+            if len(old) <= len(motion):
+                new = motion[len(old):]
+                offset = np.concatenate([old, law_force_batch(law, new[:, 0, :], new[:, 1, :])])
+                self._offset = (law, first, offset)
+                return offset
+        offset = law_force_batch(law, motion[:, 0, :], motion[:, 1, :])
+        self._offset = (law, first, offset)
+        return offset

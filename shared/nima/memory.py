@@ -230,35 +230,70 @@ def place_gate(law: MemoryLaw, u_m) -> float:
     return gate
 
 
+class _PackedAxis:
+    """One axis' knots as arrays, made once per law for ``law_force_batch``."""
+
+    __slots__ = ("values", "steps", "damping", "damping_steps", "coupling", "cross", "last_segment")
+
+    def __init__(self, axis: MemoryAxis) -> None:
+        self.values = np.asarray(axis.force_n, dtype=float)
+        self.steps = self.values[1:] - self.values[:-1]
+        self.damping = np.asarray(axis.damping_n_s_m, dtype=float)
+        self.damping_steps = self.damping[1:] - self.damping[:-1]
+        self.coupling = np.asarray(axis.coupling_n_m2, dtype=float)
+        self.cross = np.asarray(axis.cross_n_m, dtype=float)
+        self.last_segment = len(self.values) - 2
+
+
+def _packed_axes(law: MemoryLaw) -> tuple[_PackedAxis, ...]:
+    packed = law.__dict__.get("_packed_axes")
+    if packed is None:  # a frozen dataclass: the cache goes into the instance's dict directly
+        packed = law.__dict__["_packed_axes"] = tuple(_PackedAxis(axis) for axis in law.axes)
+    return packed
+
+
 def law_force_batch(law: MemoryLaw, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
-    """g for many samples at once: p, ṗ (n, 3) → (n, 3), the same law as ``axis_force``."""
+    """g for many samples at once: p, ṗ (n, 3) → (n, 3), the same law as ``axis_force``.
+
+    Row by row the same operations whatever the batch (so a row's force does not depend on the
+    rows beside it); minimum/maximum rather than ``np.clip``, whose wrapper costs more than the
+    arithmetic at these sizes."""
     u_m = np.asarray(pos_m, dtype=float) - np.asarray(law.anchor_m, dtype=float)
     du_m_s = np.asarray(vel_m_s, dtype=float)
     out = np.empty_like(u_m)
-    for i, axis in enumerate(law.axes):
-        values = np.asarray(axis.force_n)
-        damping = np.asarray(axis.damping_n_s_m)
+    for i, (axis, packed) in enumerate(zip(law.axes, _packed_axes(law))):
         x = (u_m[:, i] - axis.first_knot_m) / axis.spacing_m
-        k = np.clip(np.floor(x).astype(int), 0, len(values) - 2)
+        k = np.minimum(np.maximum(np.floor(x).astype(int), 0), packed.last_segment)
         frac = x - k
-        stiffness = values[k] + frac * (values[k + 1] - values[k])
-        fb = np.clip(frac, 0.0, 1.0)
-        b = damping[k] + fb * (damping[k + 1] - damping[k])
-        c = np.clip(u_m @ np.asarray(axis.coupling_n_m2), -axis.max_stiffness_n_m, 0.0)
-        out[:, i] = np.clip(stiffness - b * du_m_s[:, i] + c * u_m[:, i] + u_m @ np.asarray(axis.cross_n_m),
-                            axis.force_lo_n, axis.force_hi_n)
+        stiffness = packed.values[k] + frac * packed.steps[k]
+        fb = np.minimum(np.maximum(frac, 0.0), 1.0)
+        b = packed.damping[k] + fb * packed.damping_steps[k]
+        c = np.minimum(np.maximum(u_m @ packed.coupling, -axis.max_stiffness_n_m), 0.0)
+        f = stiffness - b * du_m_s[:, i] + c * u_m[:, i] + u_m @ packed.cross
+        out[:, i] = np.minimum(np.maximum(f, axis.force_lo_n), axis.force_hi_n)
     if law.normal_axis >= 0:
-        gate = np.clip(law.normal_sign * out[:, law.normal_axis] / law.contact_n, 0.0, 1.0)
-        lateral = np.arange(N_AXES) != law.normal_axis
-        for j in np.flatnonzero(lateral):
-            axis = law.axes[j]
+        gate = np.minimum(np.maximum(law.normal_sign * out[:, law.normal_axis] / law.contact_n, 0.0), 1.0)
+        for j, axis in enumerate(law.axes):
+            if j == law.normal_axis:
+                continue
             outside = np.maximum(np.maximum(axis.first_knot_m - u_m[:, j], u_m[:, j] - axis.last_knot_m), 0.0)
             gate = gate * np.maximum(1.0 - outside / law.place_m, 0.0)
-        out[:, lateral] *= gate[:, None]
+        for j in range(N_AXES):
+            if j != law.normal_axis:
+                out[:, j] *= gate
     return out
 
 
 # --------------------------------------------------------------------------- identification
+
+
+def _offsets(blocks: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """Where each of ``blocks``' column ranges sits in the rows that hold only them."""
+    out, at = [], 0
+    for a, b in blocks:
+        out.append((at, at + b - a))
+        at += b - a
+    return out
 
 
 def _difference_penalty(knots: int, order: int) -> np.ndarray:
@@ -343,33 +378,51 @@ class MemoryIdentifier:
         u = kin[:, 0, :] - self._anchor
         du = kin[:, 1, :] / _VELOCITY_SCALE_M_S
         for i in range(N_AXES):
-            rows = self._rows(u, du, i)  # (m, width)
+            rows, blocks = self._band_rows(u, du, i)
             wr = rows * weights[:, None]
-            self._gram[i] += wr.T @ rows
-            self._cross[i] += wr.T @ force_n[:, i]
+            gram, cross = wr.T @ rows, wr.T @ force_n[:, i]
+            # Only the columns the batch touches: adding the others' zeros would change nothing.
+            for (a0, a1), (c0, c1) in zip(blocks, _offsets(blocks)):
+                self._cross[i, a0:a1] += cross[c0:c1]
+                for (b0, b1), (d0, d1) in zip(blocks, _offsets(blocks)):
+                    self._gram[i, a0:a1, b0:b1] += gram[c0:c1, d0:d1]
         if self._in_contact:
             self._f_lo = np.minimum(self._f_lo, force_n.min(axis=0))
             self._f_hi = np.maximum(self._f_hi, force_n.max(axis=0))
         self._dirty = True
 
-    def _rows(self, u: np.ndarray, du: np.ndarray, axis: int) -> np.ndarray:
-        """Design rows of one axis: hat weights of u_i on the knots, (with damping) the same
-        times −u̇_i, and u_i·u_j per axis j ≠ i in mm² (the coupling; u_i² is left out)."""
+    def _band_rows(self, u: np.ndarray, du: np.ndarray, axis: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
+        """One axis' design rows, only on the columns this batch touches, and those columns.
+
+        A row of the full design (width ``_width``) holds the hat weights of u_i on the knots,
+        (with damping) the same times −u̇_i, and u_i·u_j per axis j ≠ i in mm² (the coupling)
+        and u_j in mm (the cross terms), u_i's own left out. A sample touches only the two
+        knots around it, so a batch's rows are zero outside the knots its samples fall
+        between: returned are those knots' columns, the same knots' damping columns and the
+        six coupling and cross columns, as the column ranges ``[(start, stop), …]`` of the
+        full design, in order."""
         cfg = self.config
         x = np.clip((u[:, axis] - self._u0) / cfg.knot_spacing_m, 0.0, self._k - 1 - 1e-9)
         k = np.floor(x).astype(int)
         frac = x - k
-        rows = np.zeros((len(u), self._width))
-        idx = np.arange(len(u))
-        rows[idx, k] = 1.0 - frac
-        rows[idx, k + 1] = frac
+        lo = int(k.min())
+        n_knots = int(k.max()) + 2 - lo
+        blocks = [(lo, lo + n_knots)]
         if cfg.damping:
-            rows[:, self._k : 2 * self._k] = -rows[:, : self._k] * du[:, axis, None]
-        rows[:, -2 * N_AXES : -N_AXES] = (u[:, axis, None] * u) / _COUPLING_SCALE_M2
-        rows[:, -N_AXES:] = u / 1e-3
-        rows[:, self._width - 2 * N_AXES + axis] = 0.0
-        rows[:, self._width - N_AXES + axis] = 0.0
-        return rows
+            blocks.append((self._k + lo, self._k + lo + n_knots))
+        blocks.append((self._width - 2 * N_AXES, self._width))
+        rows = np.zeros((len(u), sum(b - a for a, b in blocks)))
+        idx = np.arange(len(u))
+        rows[idx, k - lo] = 1.0 - frac
+        rows[idx, k - lo + 1] = frac
+        if cfg.damping:
+            rows[:, n_knots : 2 * n_knots] = -rows[:, :n_knots] * du[:, axis, None]
+        tail = rows.shape[1] - 2 * N_AXES
+        rows[:, tail : tail + N_AXES] = (u[:, axis, None] * u) / _COUPLING_SCALE_M2
+        rows[:, tail + N_AXES :] = u / 1e-3
+        rows[:, tail + axis] = 0.0
+        rows[:, tail + N_AXES + axis] = 0.0
+        return rows, blocks
 
     def _begin_contact(self, onset_m: np.ndarray) -> None:
         """A new contact. Within ``same_place_m`` of the last onset it is the same place

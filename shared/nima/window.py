@@ -177,6 +177,7 @@ class Identifier:
         """Σ of the Gram diagonal's increments since the last rebuild: the scale of its rounding."""
         self._t_last: float | None = None
         self._ridge = np.zeros(N_AXES)
+        self._samples_added = 0
 
     # -- state
 
@@ -239,6 +240,7 @@ class Identifier:
         phi = self._features(motion)
         ring = self._ring
         ring.push(t_s, motion, force_n, phi)
+        self._samples_added += len(t_s)
         if not anchor_moved:
             terms = SufficientStats.batch_terms(phi, force_n)
             self._added_diag += np.einsum("...ii->...i", terms[0])
@@ -321,6 +323,12 @@ class Identifier:
     def window_motion(self) -> np.ndarray:
         """(n, 3 quantities, 3 axes) motion of the window's samples, oldest first (a view)."""
         return self._ring.window()[1]
+
+    @property
+    def first_sample_index(self) -> int:
+        """The index, counted over every sample ever added, of the window's oldest one: a row
+        of ``window_motion`` is the same sample as long as its index is."""
+        return self._samples_added - self._ring.count
 
     def _with_offset(self, offset_n: np.ndarray | None) -> tuple[SufficientStats, SufficientStats]:
         """The window's and the holdout's statistics of f − offset instead of f.
