@@ -210,7 +210,7 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
                     on_status(_snapshot(config, health, rates, pipeline, t, presence.alive.is_set()))
             budget.lap(STATUS)
             if config.record:
-                rec_t.append(time.monotonic())
+                rec_t.append(now)  # the tick's own time, which the renderer's fade and limits ran on
                 rec_force.append(pipeline.force_n)  # follower frame, comparable with the follower's record
                 rec_held.append(state.held)
             budget.lap(OUTPUT)

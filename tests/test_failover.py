@@ -41,6 +41,10 @@ def test_follower_killed_mid_contact_then_restarted(tmp_path) -> None:
         stop_all(follower, leader, restarted)
     rec = np.load(tmp_path / "leader.npz")
     t, force = rec["t_monotonic_s"], np.linalg.norm(rec["rendered_n"], axis=1)
+    # Each force is stamped with its tick's own time, the one the fade ran on: a tick delayed
+    # after rendering must not shorten the interval it is judged over.
+    session_rendered = read_session(tmp_path / "leader.rec").rendered["force_n"]
+    assert len(session_rendered.t_s) and np.all(np.isin(session_rendered.t_s, t))  # a slow disk may drop records, never move them
     render = RenderConfig()
     # The fade starts from the newest model the leader got from the killed follower: on a busy
     # host that can be some ticks before or after the kill itself.

@@ -230,25 +230,38 @@ def place_gate(law: MemoryLaw, u_m) -> float:
     return gate
 
 
-class _PackedAxis:
-    """One axis' knots as arrays, made once per law for ``law_force_batch``."""
+class _PackedLaw:
+    """A law's knots as flat arrays, made once per law for ``law_force_batch``: the three axes'
+    knot values end to end, so that one gather serves all three."""
 
-    __slots__ = ("values", "steps", "damping", "damping_steps", "coupling", "cross", "last_segment")
+    __slots__ = ("anchor", "first", "spacing", "last_segment", "start", "values", "steps", "damping",
+                 "damping_steps", "coupling", "cross", "max_stiffness", "force_lo", "force_hi")
 
-    def __init__(self, axis: MemoryAxis) -> None:
-        self.values = np.asarray(axis.force_n, dtype=float)
-        self.steps = self.values[1:] - self.values[:-1]
-        self.damping = np.asarray(axis.damping_n_s_m, dtype=float)
-        self.damping_steps = self.damping[1:] - self.damping[:-1]
-        self.coupling = np.asarray(axis.coupling_n_m2, dtype=float)
-        self.cross = np.asarray(axis.cross_n_m, dtype=float)
-        self.last_segment = len(self.values) - 2
+    def __init__(self, law: MemoryLaw) -> None:
+        axes = law.axes
+        values = [np.asarray(a.force_n, dtype=float) for a in axes]
+        damping = [np.asarray(a.damping_n_s_m, dtype=float) for a in axes]
+        self.anchor = np.asarray(law.anchor_m, dtype=float)
+        self.first = np.array([a.first_knot_m for a in axes])
+        self.spacing = np.array([a.spacing_m for a in axes])
+        self.last_segment = np.array([len(v) - 2 for v in values])
+        self.start = np.cumsum([0] + [len(v) for v in values[:-1]])
+        self.values = np.concatenate(values)
+        self.damping = np.concatenate(damping)
+        # Per knot, the step to the next one (an axis' last knot gets a step never gathered).
+        self.steps = np.concatenate([np.append(v[1:] - v[:-1], 0.0) for v in values])
+        self.damping_steps = np.concatenate([np.append(d[1:] - d[:-1], 0.0) for d in damping])
+        self.coupling = [np.asarray(a.coupling_n_m2, dtype=float) for a in axes]
+        self.cross = [np.asarray(a.cross_n_m, dtype=float) for a in axes]
+        self.max_stiffness = np.array([a.max_stiffness_n_m for a in axes])
+        self.force_lo = np.array([a.force_lo_n for a in axes])
+        self.force_hi = np.array([a.force_hi_n for a in axes])
 
 
-def _packed_axes(law: MemoryLaw) -> tuple[_PackedAxis, ...]:
-    packed = law.__dict__.get("_packed_axes")
+def _packed(law: MemoryLaw) -> _PackedLaw:
+    packed = law.__dict__.get("_packed")
     if packed is None:  # a frozen dataclass: the cache goes into the instance's dict directly
-        packed = law.__dict__["_packed_axes"] = tuple(_PackedAxis(axis) for axis in law.axes)
+        packed = law.__dict__["_packed"] = _PackedLaw(law)
     return packed
 
 
@@ -256,21 +269,22 @@ def law_force_batch(law: MemoryLaw, pos_m: np.ndarray, vel_m_s: np.ndarray) -> n
     """g for many samples at once: p, ṗ (n, 3) → (n, 3), the same law as ``axis_force``.
 
     Row by row the same operations whatever the batch (so a row's force does not depend on the
-    rows beside it); minimum/maximum rather than ``np.clip``, whose wrapper costs more than the
-    arithmetic at these sizes."""
-    u_m = np.asarray(pos_m, dtype=float) - np.asarray(law.anchor_m, dtype=float)
+    rows beside it), the three axes side by side in (n, 3) arrays, and minimum/maximum rather
+    than ``np.clip``, whose wrapper costs more than the arithmetic at these sizes."""
+    p = _packed(law)
+    u_m = np.asarray(pos_m, dtype=float) - p.anchor
     du_m_s = np.asarray(vel_m_s, dtype=float)
-    out = np.empty_like(u_m)
-    for i, (axis, packed) in enumerate(zip(law.axes, _packed_axes(law))):
-        x = (u_m[:, i] - axis.first_knot_m) / axis.spacing_m
-        k = np.minimum(np.maximum(np.floor(x).astype(int), 0), packed.last_segment)
-        frac = x - k
-        stiffness = packed.values[k] + frac * packed.steps[k]
-        fb = np.minimum(np.maximum(frac, 0.0), 1.0)
-        b = packed.damping[k] + fb * packed.damping_steps[k]
-        c = np.minimum(np.maximum(u_m @ packed.coupling, -axis.max_stiffness_n_m), 0.0)
-        f = stiffness - b * du_m_s[:, i] + c * u_m[:, i] + u_m @ packed.cross
-        out[:, i] = np.minimum(np.maximum(f, axis.force_lo_n), axis.force_hi_n)
+    x = (u_m - p.first) / p.spacing
+    k = np.minimum(np.maximum(np.floor(x).astype(int), 0), p.last_segment)
+    frac = x - k
+    at = k + p.start
+    stiffness = p.values[at] + frac * p.steps[at]
+    fb = np.minimum(np.maximum(frac, 0.0), 1.0)
+    b = p.damping[at] + fb * p.damping_steps[at]
+    coupling = np.column_stack([u_m @ c for c in p.coupling])
+    cross = np.column_stack([u_m @ c for c in p.cross])
+    c = np.minimum(np.maximum(coupling, -p.max_stiffness), 0.0)
+    out = np.minimum(np.maximum(stiffness - b * du_m_s + c * u_m + cross, p.force_lo), p.force_hi)
     if law.normal_axis >= 0:
         gate = np.minimum(np.maximum(law.normal_sign * out[:, law.normal_axis] / law.contact_n, 0.0), 1.0)
         for j, axis in enumerate(law.axes):
