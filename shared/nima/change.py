@@ -14,6 +14,10 @@ from shared.nima.model import ImpedanceModel, window_force_batch
 
 _LAW_POINTS_PER_AXIS = 5
 """Probe positions per axis across a law's knots (5³ points, each at three velocities)."""
+_LAW_GRID = np.indices((_LAW_POINTS_PER_AXIS,) * N_AXES).reshape(N_AXES, -1)
+"""Per axis, the index of each grid point's position along it (the grid in C order)."""
+_SUPPORT_PICKS = np.array(np.meshgrid(range(3), range(3), range(3), indexing="ij")).reshape(N_QUANTITIES, -1).T
+"""(27, quantity): low, zero or high of each quantity, every combination."""
 
 
 def _support_probes(model: ImpedanceModel) -> np.ndarray:
@@ -22,8 +26,7 @@ def _support_probes(model: ImpedanceModel) -> np.ndarray:
     lo = np.array([axis.support_lo for axis in model.axes]).T  # (quantity, axis)
     hi = np.array([axis.support_hi for axis in model.axes]).T
     picks = np.stack([lo, np.zeros_like(lo), hi])  # (pick, quantity, axis)
-    choice = np.array(np.meshgrid(range(3), range(3), range(3), indexing="ij")).reshape(N_QUANTITIES, -1).T  # (27, quantity)
-    return picks[choice, np.arange(N_QUANTITIES)[None, :], :]
+    return picks[_SUPPORT_PICKS, np.arange(N_QUANTITIES)[None, :], :]
 
 
 def perceptibly_different(new: ImpedanceModel, old: ImpedanceModel | None, jnd_fraction: float = 0.08, floor_n: float = 0.05) -> bool:
@@ -74,7 +77,7 @@ def _law_probes(law: MemoryLaw, model: ImpedanceModel) -> tuple[np.ndarray, np.n
     highest velocity: where the leader will render this law."""
     spans = [np.linspace(law.anchor_m[j] + axis.first_knot_m, law.anchor_m[j] + axis.last_knot_m, _LAW_POINTS_PER_AXIS)
              for j, axis in enumerate(law.axes)]
-    grid = np.stack(np.meshgrid(*spans, indexing="ij"), axis=-1).reshape(-1, N_AXES)
+    grid = np.column_stack([span[index] for span, index in zip(spans, _LAW_GRID)])
     v_lo = np.array([ax.support_lo[1] for ax in model.axes])
     v_hi = np.array([ax.support_hi[1] for ax in model.axes])
     pos = np.concatenate([grid, grid, grid])

@@ -269,33 +269,36 @@ def law_force_batch(law: MemoryLaw, pos_m: np.ndarray, vel_m_s: np.ndarray) -> n
     """g for many samples at once: p, ṗ (n, 3) → (n, 3), the same law as ``axis_force``.
 
     Row by row the same operations whatever the batch (so a row's force does not depend on the
-    rows beside it), the three axes side by side in (n, 3) arrays, and minimum/maximum rather
-    than ``np.clip``, whose wrapper costs more than the arithmetic at these sizes."""
+    rows beside it). The arithmetic runs on (3, n) copies, one row per axis: numpy's inner loop
+    is then n long, not 3; minimum/maximum rather than ``np.clip``, whose wrapper costs more
+    than the arithmetic at these sizes."""
     p = _packed(law)
     u_m = np.asarray(pos_m, dtype=float) - p.anchor
-    du_m_s = np.asarray(vel_m_s, dtype=float)
-    x = (u_m - p.first) / p.spacing
-    k = np.minimum(np.maximum(np.floor(x).astype(int), 0), p.last_segment)
+    u = np.ascontiguousarray(u_m.T)
+    du = np.ascontiguousarray(np.asarray(vel_m_s, dtype=float).T)
+    x = (u - p.first[:, None]) / p.spacing[:, None]
+    k = np.minimum(np.maximum(np.floor(x).astype(int), 0), p.last_segment[:, None])
     frac = x - k
-    at = k + p.start
+    at = k + p.start[:, None]
     stiffness = p.values[at] + frac * p.steps[at]
     fb = np.minimum(np.maximum(frac, 0.0), 1.0)
     b = p.damping[at] + fb * p.damping_steps[at]
-    coupling = np.column_stack([u_m @ c for c in p.coupling])
-    cross = np.column_stack([u_m @ c for c in p.cross])
-    c = np.minimum(np.maximum(coupling, -p.max_stiffness), 0.0)
-    out = np.minimum(np.maximum(stiffness - b * du_m_s + c * u_m + cross, p.force_lo), p.force_hi)
-    if law.normal_axis >= 0:
-        gate = np.minimum(np.maximum(law.normal_sign * out[:, law.normal_axis] / law.contact_n, 0.0), 1.0)
+    coupling = np.stack([u_m @ c for c in p.coupling])  # the products as numpy forms them on rows of u
+    cross = np.stack([u_m @ c for c in p.cross])
+    c = np.minimum(np.maximum(coupling, -p.max_stiffness[:, None]), 0.0)
+    out = np.minimum(np.maximum(stiffness - b * du + c * u + cross, p.force_lo[:, None]), p.force_hi[:, None])
+    normal = law.normal_axis
+    if normal >= 0:
+        gate = np.minimum(np.maximum(law.normal_sign * out[normal] / law.contact_n, 0.0), 1.0)
         for j, axis in enumerate(law.axes):
-            if j == law.normal_axis:
+            if j == normal:
                 continue
-            outside = np.maximum(np.maximum(axis.first_knot_m - u_m[:, j], u_m[:, j] - axis.last_knot_m), 0.0)
+            outside = np.maximum(np.maximum(axis.first_knot_m - u[j], u[j] - axis.last_knot_m), 0.0)
             gate = gate * np.maximum(1.0 - outside / law.place_m, 0.0)
         for j in range(N_AXES):
-            if j != law.normal_axis:
-                out[:, j] *= gate
-    return out
+            if j != normal:
+                out[j] *= gate
+    return np.ascontiguousarray(out.T)
 
 
 # --------------------------------------------------------------------------- identification
@@ -523,17 +526,18 @@ class MemoryIdentifier:
         h = cfg.knot_spacing_m
         theta = np.where(np.isfinite(theta), theta, 0.0)
         values = theta[: self._k]
-        slopes = np.clip(np.diff(values) / h, -cfg.max_stiffness_n_m, 0.0)
+        slopes = np.minimum(np.maximum((values[1:] - values[:-1]) / h, -cfg.max_stiffness_n_m), 0.0)
         r = int(np.argmax(weight))
         curve = np.concatenate([[0.0], np.cumsum(slopes * h)])
         curve += values[r] - curve[r]
-        curve = np.clip(curve, -_MAX_KNOT_FORCE_N, _MAX_KNOT_FORCE_N)
-        damping = (np.clip(theta[self._k : 2 * self._k] / _VELOCITY_SCALE_M_S, 0.0, cfg.max_damping_n_s_m)
+        curve = np.minimum(np.maximum(curve, -_MAX_KNOT_FORCE_N), _MAX_KNOT_FORCE_N)
+        damping = (np.minimum(np.maximum(theta[self._k : 2 * self._k] / _VELOCITY_SCALE_M_S, 0.0), cfg.max_damping_n_s_m)
                    if cfg.damping else np.zeros(self._k))
         # Bounded far inside the wire's limits: c is clamped to k_max when rendered anyway, and
         # a lateral force from another axis' u steeper than k_max is not a drag.
-        coupling = tuple(float(np.clip(x / _COUPLING_SCALE_M2, -1e8, 1e8)) for x in theta[-2 * N_AXES : -N_AXES])
-        cross = tuple(float(np.clip(x / 1e-3, -cfg.max_stiffness_n_m, cfg.max_stiffness_n_m)) for x in theta[-N_AXES:])
+        k_max = cfg.max_stiffness_n_m
+        coupling = tuple(min(max(x / _COUPLING_SCALE_M2, -1e8), 1e8) for x in theta[-2 * N_AXES : -N_AXES].tolist())
+        cross = tuple(min(max(x / 1e-3, -k_max), k_max) for x in theta[-N_AXES:].tolist())
         used = np.flatnonzero(weight > 1e-3 * weight.max())
         first, last = max(int(used[0]) - 1, 0), min(int(used[-1]) + 1, self._k - 1)  # ≥ 2 knots: K ≥ 5
         sl = slice(first, last + 1)
@@ -541,6 +545,6 @@ class MemoryIdentifier:
         # beyond what was measured, to twice it on each side; on a side where no force of that
         # sign was measured (above a surface) it stays at zero: the law never pulls there.
         return MemoryAxis(first_knot_m=self._u0 + first * h, spacing_m=h,
-                          force_n=tuple(float(x) for x in curve[sl]), damping_n_s_m=tuple(float(x) for x in damping[sl]),
+                          force_n=tuple(curve[sl].tolist()), damping_n_s_m=tuple(damping[sl].tolist()),
                           force_lo_n=2.0 * float(min(f_lo, 0.0)), force_hi_n=2.0 * float(max(f_hi, 0.0)),
                           coupling_n_m2=coupling, cross_n_m=cross, max_stiffness_n_m=cfg.max_stiffness_n_m)
