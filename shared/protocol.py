@@ -194,33 +194,37 @@ def _array(name: str, value: Any, length: int) -> Sequence[Any]:
 def _vector(name: str, value: Any, length: int, bound: float, precision: str = "f32") -> tuple[float, ...]:
     """A tuple of ``length`` Python floats, each finite, within ``[-bound, bound]`` and rounded."""
     items = _array(name, value, length)
-    rounded = _f32_vector(items, bound) if precision == "f32" else _exact_block(items, -bound, bound, precision)
+    rounded = _f32_vector(items, bound) if precision == "f32" else _round_block(items, -bound, bound, precision)
     if rounded is not None:
         return rounded
     return tuple(_real(f"{name}[{i}]", x, -bound, bound, precision=precision) for i, x in enumerate(items))
 
 
-def _exact_block(items: Sequence[Any], lo: float, hi: float, precision: str, lo_open: bool = False) -> tuple[float, ...] | None:
-    """``_real`` on every item, inlined for the common case of a decoded message: plain reals
-    already at their wire precision, so that every rounding, to nearest or outward, leaves them
-    as they are, and inside the range. The same values as the per-element path; None at the
-    first item that is not such a value (the per-element path then rounds it or names it)."""
+def _round_block(items: Sequence[Any], lo: float, hi: float, precision: str, lo_open: bool = False) -> tuple[float, ...] | None:
+    """``_real`` on every item, inlined for blocks of plain reals (a message being built, or one
+    decoded, whose values are already at their precision): the same rounding, to nearest or
+    outward, and the same range check, without a call and an error label per element. None
+    at the first item that is not a plain finite real inside the range: the per-element path
+    then rounds it or names it."""
     fmt = _F32 if precision == "f32" else _F16
+    up, down = precision == "f16+", precision == "f16-"
     base = precision.rstrip("+-")
     lo_w, hi_w = _bound(lo, base), _bound(hi, base)
     out = []
     for x in items:
         if type(x) not in _PLAIN_REALS:  # bool is not a number here: refused as _real does
             return None
-        x = float(x)
         try:
-            if fmt.unpack(fmt.pack(x))[0] != x:  # not at its precision (NaN neither)
-                return None
+            x = float(x)
+            r = fmt.unpack(fmt.pack(x))[0]
         except OverflowError:
             return None
-        if not lo_w <= x <= hi_w or (lo_open and x == lo_w) or x - x != 0.0:  # a bound may round to inf
+        if (up and r < x) or (down and r > x):
+            r = _f16_step(r, up=up)
+        # x - x is 0 only for a finite x (a bound may round to inf, and inf then passes it)
+        if not lo_w <= r <= hi_w or (lo_open and r == lo_w) or x - x != 0.0:
             return None
-        out.append(x)
+        out.append(r)
     return tuple(out)
 
 
@@ -253,9 +257,9 @@ def _knot_vector(name: str, value: Any, lo: float, hi: float, precision: str = "
     else:
         size = len(value) if isinstance(value, (list, tuple, np.ndarray)) else type(value).__name__
         raise ProtocolError(f"{name}: expected an array of 2 to {MAX_KNOTS} knots, got {size}")
-    exact = _exact_block(items, lo, hi, precision)
-    if exact is not None:
-        return exact
+    rounded = _round_block(items, lo, hi, precision)
+    if rounded is not None:
+        return rounded
     return tuple(_real(f"{name}[{i}]", x, lo, hi, precision=precision) for i, x in enumerate(items))
 
 

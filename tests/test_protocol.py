@@ -1023,15 +1023,25 @@ def test_a_law_book_completes_a_model_naming_the_law_it_holds_and_no_other() -> 
 
 
 @FAST
-@given(st.lists(st.one_of(st.floats(width=16), st.floats(width=32), st.floats(), st.integers(-70000, 70000), st.booleans()),
-                min_size=1, max_size=8),
+@given(st.lists(st.one_of(st.floats(width=16), st.floats(width=32), st.floats(), st.integers(-(10**400), 10**400),
+                          st.integers(-70000, 70000), st.booleans()), min_size=1, max_size=8),
        st.sampled_from(["f32", "f16", "f16-", "f16+"]), st.floats(0.0, 70000.0), st.booleans())
 @example([math.inf], "f16", 65520.0, False)  # a bound that rounds to inf at f16 still refuses inf
-def test_the_exact_block_path_gives_the_per_element_values(items, precision, bound, lo_open) -> None:
-    """The fast path for decoded blocks returns what ``_real`` returns element by element, or
-    None (leaving them to it): never another value, never a value ``_real`` would refuse."""
-    fast = p._exact_block(items, -bound, bound, precision, lo_open)
+@example([10**400], "f16", 1.0, False)  # too large for a float64: refused, not raised as OverflowError
+def test_the_block_path_gives_the_per_element_values(items, precision, bound, lo_open) -> None:
+    """The fast path for blocks returns what ``_real`` returns element by element, or None
+    (leaving them to it): never another value, never a value ``_real`` would refuse."""
+    fast = p._round_block(items, -bound, bound, precision, lo_open)
     if fast is None:
         return
     assert fast == tuple(p._real("x", x, -bound, bound, lo_open=lo_open, precision=precision) for x in items)
     assert all(type(x) is float for x in fast)
+
+
+@FAST
+@given(st.lists(st.floats(-1000.0, 1000.0), min_size=1, max_size=8), st.sampled_from(["f32", "f16", "f16-", "f16+"]))
+def test_the_block_path_takes_plain_reals_in_range(items, precision) -> None:
+    """Finite floats inside the range, rounded or not, go the fast way (building a message
+    and decoding one), with the per-element path's values."""
+    fast = p._round_block(items, -2000.0, 2000.0, precision)
+    assert fast == tuple(p._real("x", x, -2000.0, 2000.0, precision=precision) for x in items)
