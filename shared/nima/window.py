@@ -309,15 +309,16 @@ class Identifier:
             z = np.zeros((N_AXES, N_QUANTITIES))
             return z, z.copy(), np.zeros(N_AXES), np.zeros(N_AXES)
         _, motion, forces, _ = self._ring.window()
-        flat = motion.reshape(len(motion), -1)
-        lo = flat.min(axis=0).reshape(N_QUANTITIES, N_AXES)
-        hi = flat.max(axis=0).reshape(N_QUANTITIES, N_AXES)
+        # Reduced along contiguous rows: over the samples of a (n, 9) block, numpy's reduction
+        # runs an inner loop 9 long, n times, three times slower than over a transposed copy.
+        columns = np.ascontiguousarray(motion.reshape(len(motion), -1).T)
+        lo = columns.min(axis=1).reshape(N_QUANTITIES, N_AXES)
+        hi = columns.max(axis=1).reshape(N_QUANTITIES, N_AXES)
         if self.motion_def is MotionDefinition.CONTACT_ONSET:  # u = p - anchor: shift the box
             lo[0] -= self._reference
             hi[0] -= self._reference
-        if offset_n is not None:
-            forces = forces - offset_n
-        f_lo, f_hi = forces.min(axis=0), forces.max(axis=0)
+        forces = np.ascontiguousarray((forces if offset_n is None else forces - offset_n).T)
+        f_lo, f_hi = forces.min(axis=1), forces.max(axis=1)
         return np.minimum(lo, 0.0).T, np.maximum(hi, 0.0).T, np.minimum(f_lo, 0.0), np.maximum(f_hi, 0.0)
 
     def window_motion(self) -> np.ndarray:
