@@ -16,6 +16,8 @@ _LAW_POINTS_PER_AXIS = 5
 """Probe positions per axis across a law's knots (5³ points, each at three velocities)."""
 _LAW_GRID = np.indices((_LAW_POINTS_PER_AXIS,) * N_AXES).reshape(N_AXES, -1)
 """Per axis, the index of each grid point's position along it (the grid in C order)."""
+_LAW_STEPS = np.arange(_LAW_POINTS_PER_AXIS, dtype=float)[None, :]
+_LAW_AXES = np.arange(N_AXES)[:, None]
 _SUPPORT_PICKS = np.array(np.meshgrid(range(3), range(3), range(3), indexing="ij")).reshape(N_QUANTITIES, -1).T
 """(27, quantity): low, zero or high of each quantity, every combination."""
 
@@ -75,11 +77,15 @@ def laws_differ(new: ImpedanceModel, old: ImpedanceModel, jnd_fraction: float = 
 def _law_probes(law: MemoryLaw, model: ImpedanceModel) -> tuple[np.ndarray, np.ndarray]:
     """Positions on a grid over the law's knots, each at rest and at the window's lowest and
     highest velocity: where the leader will render this law."""
-    spans = [np.linspace(law.anchor_m[j] + axis.first_knot_m, law.anchor_m[j] + axis.last_knot_m, _LAW_POINTS_PER_AXIS)
-             for j, axis in enumerate(law.axes)]
-    grid = np.column_stack([span[index] for span, index in zip(spans, _LAW_GRID)])
-    v_lo = np.array([ax.support_lo[1] for ax in model.axes])
-    v_hi = np.array([ax.support_hi[1] for ax in model.axes])
+    start = np.array([a + axis.first_knot_m for a, axis in zip(law.anchor_m, law.axes)])
+    stop = np.array([a + axis.last_knot_m for a, axis in zip(law.anchor_m, law.axes)])
+    # np.linspace(start, stop, 5) per axis, its arithmetic: i·step + start, the last point stop
+    spans = _LAW_STEPS * ((stop - start) / (_LAW_POINTS_PER_AXIS - 1))[:, None] + start[:, None]
+    spans[:, -1] = stop
+    grid = spans[_LAW_AXES, _LAW_GRID].T  # (125, 3)
+    n = len(grid)
     pos = np.concatenate([grid, grid, grid])
-    vel = np.concatenate([np.zeros_like(grid), np.broadcast_to(v_lo, grid.shape), np.broadcast_to(v_hi, grid.shape)])
+    vel = np.zeros_like(pos)
+    vel[n : 2 * n] = [ax.support_lo[1] for ax in model.axes]
+    vel[2 * n :] = [ax.support_hi[1] for ax in model.axes]
     return pos, vel

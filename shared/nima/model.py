@@ -105,9 +105,10 @@ def window_force_batch(model: ImpedanceModel, bases: np.ndarray) -> np.ndarray:
     bases = np.asarray(bases, dtype=float)
     scale = np.asarray(model.feature_scale, dtype=float)
     out = np.empty((len(bases), N_AXES))
-    for i, axis in enumerate(model.axes):
-        x = np.clip(bases[:, :, i], axis.support_lo, axis.support_hi) / scale
-        out[:, i] = np.clip(augmented_state(x, axis.order) @ np.asarray(axis.params, dtype=float), axis.force_lo_n, axis.force_hi_n)
+    for i, axis in enumerate(model.axes):  # minimum/maximum: np.clip's wrapper costs more than its work here
+        x = np.minimum(np.maximum(bases[:, :, i], axis.support_lo), axis.support_hi) / scale
+        f = augmented_state(x, axis.order) @ np.asarray(axis.params, dtype=float)
+        out[:, i] = np.minimum(np.maximum(f, axis.force_lo_n), axis.force_hi_n)
     return out
 
 
