@@ -9,9 +9,10 @@ basis; identification in its own process, as in the service). The leader's tick:
 that arrived decoded, the simulated handle and hand advanced and read, ``LeaderPipeline.step``
 (rendering, the motion message) and the force commanded. Printed per run: each tick's mean and
 median [µs] and the share of it the simulated parts take (the world; the hand), which a real
-rig replaces, so the pipeline's share alone is what the same work costs on hardware; and each
+rig replaces, so the pipeline's share alone is what the same work costs on hardware; each
 median as a multiple of ``bench/bench_nima.py``'s nima+memory rendering tick on this host, so
-that hosts can be compared. Nothing is asserted.
+that hosts can be compared; and where each tick goes, section by section (``SECTIONS``, means).
+Nothing is asserted.
 """
 
 from __future__ import annotations
@@ -35,8 +36,18 @@ from nima_app.scenario import PegTransfer
 from shared import protocol
 
 
+SECTIONS = {
+    "leader": ("models in (decode, apply)", "the simulated handle and hand", "rendering and the motion message"),
+    "follower": ("the newest command in", "the arm's bounded target", "the simulated world and sensor",
+                 "the pipeline (identification in its own process)"),
+}
+"""Where each service's tick goes, in the order the tick runs them; the simulated parts are what
+a real rig replaces."""
+SIMULATED = ("the simulated handle and hand", "the simulated world and sensor")
+
+
 def run(ticks: int) -> dict[str, list[float]]:
-    """Per tick [s]: the follower's work, its world's part, the leader's work, its hand's part."""
+    """Per tick [s], after the first 1000 (the tare and the first models): each of ``SECTIONS``."""
     cfg = WorldConfig()
     world = SurgicalWorld(cfg, seed=0)
     extractor = with_zeroing(NominalCompensation(cfg.tool_mass_kg, cfg.trocar), ZeroingConfig(), 1.0 / cfg.rate_hz)
@@ -45,42 +56,50 @@ def run(ticks: int) -> dict[str, list[float]]:
     device = SimHapticDevice(SimDeviceConfig(), SimOperatorHand(HandConfig(), PegTransfer().path))
     leader = LeaderPipeline(LeaderConfig(), stamp_ns=protocol.WallStamps())
     device.connect()
-    out: dict[str, list[float]] = {"follower": [], "world": [], "leader": [], "hand": []}
+    names = SECTIONS["leader"] + SECTIONS["follower"]
+    out: dict[str, list[float]] = {name: [] for name in names}
     models: list[bytes] = []
+    clock = time.perf_counter
     try:
         for tick in range(ticks):
             t = tick * 1e-3
-            t0 = time.perf_counter()
+            t0 = clock()
             for payload in models:
                 leader.on_impedance(t, payload)
-            t_hand = time.perf_counter()
+            t1 = clock()
             device.step(1e-3)
             state = device.read()
-            hand_s = time.perf_counter() - t_hand
+            t2 = clock()
             force, motion = leader.step(t, state)
             device.command(force)
-            t1 = time.perf_counter()
+            t3 = clock()
             if motion is not None:
                 follower.on_motion(t, motion)
-            models, world_s = [], 0.0
+            t4 = clock()
+            models, target_s, world_s, pipeline_s = [], 0.0, 0.0, 0.0
             for _ in range(round(cfg.rate_hz / 1000.0)):
+                s0 = clock()
                 target = follower.robot_target(world.t_s)
-                tw = time.perf_counter()
+                s1 = clock()
                 world.command_tip(target)
                 world.set_grip(follower.grip)
                 world.step()
                 raw, robot = world.read_sensor()
-                world_s += time.perf_counter() - tw
+                s2 = clock()
                 models += [payload for kind, payload in follower.step(world.t_s, raw, robot) if kind == "impedance"]
-            t2 = time.perf_counter()
-            if tick >= 1000:  # after the tare and the first models
-                out["leader"].append(t1 - t0)
-                out["hand"].append(hand_s)
-                out["follower"].append(t2 - t1)
-                out["world"].append(world_s)
+                s3 = clock()
+                target_s, world_s, pipeline_s = target_s + s1 - s0, world_s + s2 - s1, pipeline_s + s3 - s2
+            if tick >= 1000:
+                for name, value in zip(names, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, target_s, world_s, pipeline_s)):
+                    out[name].append(value)
     finally:
         follower.close()
     return out
+
+
+def tick_totals(sections: dict[str, list[float]], service: str) -> list[float]:
+    """Each tick's whole work [s] for ``service`` ("leader" or "follower")."""
+    return [sum(parts) for parts in zip(*(sections[name] for name in SECTIONS[service]))]
 
 
 def render_tick_us() -> float:
@@ -102,11 +121,17 @@ def main(argv: list[str] | None = None) -> None:
     print(f"host: nima+memory rendering tick {tick_us:.1f} us (median, bench/bench_nima.py)")
     for _ in range(args.repeat):
         r = run(args.ticks)
-        mean = {k: 1e6 * statistics.fmean(v) for k, v in r.items()}
-        med = {k: 1e6 * statistics.median(v) for k, v in r.items()}
-        print(f"follower tick mean {mean['follower']:6.1f} us, median {med['follower']:6.1f} us ({med['follower'] / tick_us:4.1f} render ticks); "
-              f"the world {mean['world'] / mean['follower']:.0%} of it   |   leader tick mean {mean['leader']:6.1f} us, "
-              f"median {med['leader']:6.1f} us ({med['leader'] / tick_us:4.1f} render ticks); the hand {mean['hand'] / mean['leader']:.0%} of it")
+        line = []
+        for service in ("follower", "leader"):
+            total = tick_totals(r, service)
+            mean, med = 1e6 * statistics.fmean(total), 1e6 * statistics.median(total)
+            sim = sum(statistics.fmean(r[name]) for name in SECTIONS[service] if name in SIMULATED)
+            line.append(f"{service} tick mean {mean:6.1f} us, median {med:6.1f} us ({med / tick_us:4.1f} render ticks); "
+                        f"the simulated part {1e6 * sim / mean:.0%} of it")
+        print("   |   ".join(line))
+        for service in ("follower", "leader"):
+            for name in SECTIONS[service]:
+                print(f"    {service:8s} {name:50s} mean {1e6 * statistics.fmean(r[name]):6.1f} us")
 
 
 if __name__ == "__main__":
