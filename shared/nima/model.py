@@ -46,6 +46,7 @@ class _PackedModel:
     inv_scale_list: list[float]
     force_lo_list: list[float]
     force_hi_list: list[float]
+    reference_list: list[float]
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,7 @@ class ImpedanceModel:
             inv_scale_list=[1.0 / float(x) for x in self.feature_scale],
             force_lo_list=[float(a.force_lo_n) for a in self.axes],
             force_hi_list=[float(a.force_hi_n) for a in self.axes],
+            reference_list=[float(x) for x in self.reference_pos_m],
         )
 
     @staticmethod
@@ -131,12 +133,14 @@ def _window_force(packed: "_PackedModel", rows: list[list[float]]) -> list[float
 def evaluate_layers(model: ImpedanceModel, basis: np.ndarray) -> tuple[list[float], list[float]]:
     """The window's and the long-memory law's force, each per axis (zeros without a law)."""
     rows = np.asarray(basis, dtype=float).T.tolist()
-    out = _window_force(model.packed, rows)
+    packed = model.packed
+    out = _window_force(packed, rows)
     memory = model.memory
     if memory is None:
         return out, [0.0, 0.0, 0.0]
     # u of the law = p − anchor = u + reference − anchor
-    u = [rows[i][0] + float(model.reference_pos_m[i]) - memory.anchor_m[i] for i in range(N_AXES)]
+    reference, anchor = packed.reference_list, memory.anchor_m
+    u = [rows[i][0] + reference[i] - anchor[i] for i in range(N_AXES)]
     law = [axis_force(axis, u[i], rows[i][1], coupling_stiffness(axis, u), cross_force(axis, u))
            for i, axis in enumerate(memory.axes)]
     normal = memory.normal_axis
