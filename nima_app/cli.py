@@ -110,7 +110,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     from nima_app.compare import run_compare
 
-    return run_compare(Path(args.out), seed=args.seed, round_trip_s=args.round_trip_s)
+    return run_compare(Path(args.out), seed=args.seed, round_trip_s=args.round_trip_s, jobs=args.jobs)
 
 
 def _stop_on_signals():
@@ -536,6 +536,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--round-trip-s", type=non_negative, default=0.0,
                    help="round-trip delay [s] (default 0); offline only the way back is delayed, by half of it")
+    p.add_argument("--jobs", type=positive_int, default=2, metavar="N",
+                   help="variants run in parallel, each in a process of its own (default 2; the same numbers as 1)")
     retire_one_way(p, "--delay-s", "--round-trip-s", "s")
     p.set_defaults(func=cmd_compare)
 

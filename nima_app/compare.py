@@ -13,7 +13,10 @@ import numpy as np
 
 from follower.world import PHASES, synthesize
 from nima_app.metrics import kickback_ms_text
-from nima_app.offline_cli import add_method_options, offline_config, run_with_progress, summarize
+from nima_app.offline import run_offline
+from nima_app.offline_cli import add_method_options, offline_config, summarize
+from shared.motion import MotionDefinition
+from shared.pool import run_jobs
 
 VARIANTS = {
     "nima": ["--model", "nima"],
@@ -38,8 +41,31 @@ def method_args(options: list[str]) -> argparse.Namespace:
     return parser.parse_args(options)
 
 
+def _job(index: int, item: tuple, report):
+    """A job of ``shared.pool``: ("variant", …) or ("release", …)."""
+    return (_variant if item[0] == "variant" else _release_models)(index, item[1:], report)
+
+
+def _variant(index: int, item: tuple, report) -> tuple[dict, object]:
+    """One variant of ``VARIANTS`` on the recording (a job of ``shared.pool``): its summary
+    against the measured and the true force, and what it rendered; ``report(samples)`` as it goes."""
+    name, options, round_trip_s, rec, true_force_n = item
+    args = method_args(options + ["--round-trip-s", repr(round_trip_s)])
+    n = len(rec.t_s)
+    step = max(n // 200, 1)
+    result = run_offline(rec.t_s, rec.pos_m, rec.force_n, rec.held, offline_config(args),
+                         progress=lambda j: report(step) if j % step == step - 1 else None)
+    summary = summarize(rec, result, args)
+    summary["vs_true"] = summarize(rec, result, args, reference_n=true_force_n, reference="true")["phases"]
+    return summary, result
+
+
 def run_compare(out_dir: Path, seed: int = 0, round_trip_s: float = 0.0,
-             durations_s: tuple[float, float, float, float] = (2.0, 6.0, 2.0, 2.0)) -> int:
+                durations_s: tuple[float, float, float, float] = (2.0, 6.0, 2.0, 2.0), jobs: int = 2) -> int:
+    """The variants run ``jobs`` at a time, each in a process of its own (``shared.pool``): the
+    same numbers as one after the other."""
+    from tqdm import tqdm
+
     from nima_app.recording_csv import CsvRecording, write_recording, write_rendered
     from shared.files import write_json
 
@@ -50,16 +76,18 @@ def run_compare(out_dir: Path, seed: int = 0, round_trip_s: float = 0.0,
     write_recording(out_dir / "recording.csv", sim.t_s, sim.pos_m, sim.force_n, sim.held, labels,
                     {f"true_f{a}_n": sim.true_force_n[:, i] for i, a in enumerate("xyz")})
     summaries, rendered = {}, {}
-    for name, options in VARIANTS.items():
-        args = method_args(options + ["--round-trip-s", repr(round_trip_s)])
-        result = run_with_progress(rec, offline_config(args), name)
-        summary = summarize(rec, result, args)
-        summary["vs_true"] = summarize(rec, result, args, reference_n=sim.true_force_n, reference="true")["phases"]
+    instants = release_instants(sim)
+    work = [("variant", name, options, round_trip_s, rec, sim.true_force_n) for name, options in VARIANTS.items()]
+    work += [("release", definition, sim, instants) for definition in MotionDefinition]
+    total = len(VARIANTS) * len(rec.t_s) + len(MotionDefinition) * (max(instants.values(), default=-1) + 1)
+    with tqdm(total=total, desc="variants", unit="sample", disable=None, leave=False, mininterval=0.5) as bar:
+        outcomes = run_jobs(_job, work, jobs, on_report=lambda _i, samples: bar.update(samples))
+    for (_, name, *_), (summary, result) in zip(work, outcomes[: len(VARIANTS)]):  # in VARIANTS' order
         summaries[name] = summary
         rendered[name] = result
         write_rendered(out_dir / f"{name}.csv", sim.t_s, result.force_n, result.orders)
+    releases = release_study(sim, dict(zip(MotionDefinition, outcomes[len(VARIANTS):])))
     noise_floor = float(np.mean(np.linalg.norm(sim.force_n - sim.true_force_n, axis=1)))
-    releases = release_study(sim)
     report = {"seed": seed, "round_trip_s": round_trip_s, "noise_floor_mae_n": noise_floor, "variants": summaries, "release": releases}
     write_json(out_dir / "summary.json", report)
     _print_table(summaries, noise_floor)
@@ -101,24 +129,47 @@ def release_instants(sim) -> dict[str, int]:
     return out
 
 
-def release_study(sim) -> dict:
-    """Kick-back when the hand lets go in contact, per motion definition and gate."""
-    from nima_app.release import simulate_release
+def _release_models(index: int, item: tuple, report) -> dict[str, object]:
+    """For one motion definition, the window's model at each instant of ``release_instants``,
+    as a fresh ``Identifier`` fed every sample up to it gives it: one pass up to the last
+    instant, the earlier ones identified on a copy (identifying changes the next one's ridge)."""
+    import copy
+
     from shared.motion import MotionDefinition, increment_basis, kinematics
     from shared.nima import Identifier
 
+    definition, sim, instants = item
     kin = kinematics(sim.t_s, sim.pos_m, 30.0)
-    inc = increment_basis(sim.t_s, kin, 0.3)
+    source = increment_basis(sim.t_s, kin, 0.3) if definition is MotionDefinition.INCREMENT else kin
+    idf = Identifier(motion_def=definition)
+    models, j = {}, 0
+    for name, k in sorted(instants.items(), key=lambda item: item[1]):
+        while j <= k:
+            idf.add(sim.t_s[j], source[j], sim.force_n[j])
+            j += 1
+            if j % 500 == 0:
+                report(500)
+        models[name] = copy.deepcopy(idf).identify()[0]
+    report(j % 500)
+    return models
+
+
+def release_study(sim, models: dict | None = None) -> dict:
+    """Kick-back when the hand lets go in contact, per motion definition and gate. ``models``:
+    per definition, ``_release_models``' result (made here when not given)."""
+    from nima_app.release import simulate_release
+    from shared.motion import kinematics
+
+    instants = release_instants(sim)
+    if models is None:
+        models = {d: _release_models(0, (d, sim, instants), lambda _n: None) for d in MotionDefinition}
+    kin = kinematics(sim.t_s, sim.pos_m, 30.0)
     out: dict = {}
-    for name, k in release_instants(sim).items():
+    for name, k in instants.items():
         out[name] = {"t_s": float(sim.t_s[k]), "force_n": float(np.linalg.norm(sim.true_force_n[k])),
                      "speed_m_s": float(np.linalg.norm(kin[k, 1]))}
         for definition in MotionDefinition:
-            idf = Identifier(motion_def=definition)
-            source = inc if definition is MotionDefinition.INCREMENT else kin
-            for j in range(k + 1):
-                idf.add(sim.t_s[j], source[j], sim.force_n[j])
-            model, _ = idf.identify()
+            model = models[definition][name]
             for mode in ("deadman", "inferred", "velocity"):
                 r = simulate_release(model, kin[k, 0], kin[k, 1], mode)
                 out[name][f"{definition.value}/{mode}"] = {"peak_force_n": r.peak_force_n, "travel_m": r.travel_m,

@@ -34,3 +34,17 @@ def test_compare_writes_tables_csvs_summary_and_plot(tmp_path, capsys) -> None:
     assert {"still", "moving"} <= set(summary["release"])
     image = matplotlib.image.imread(tmp_path / "forces.png")
     assert image.shape[0] > 400 and image.shape[1] > 800
+
+
+def test_compare_in_parallel_prints_and_writes_what_one_process_does(tmp_path, capsys) -> None:
+    """The variants and the release study in two processes: the same tables, CSVs and summary,
+    byte for byte, as one after the other."""
+    outs = {}
+    for jobs in (1, 2):
+        folder = tmp_path / f"jobs{jobs}"
+        assert run_compare(folder, seed=3, durations_s=(0.6, 1.6, 0.5, 0.4), jobs=jobs) == 0
+        outs[jobs] = capsys.readouterr().out.replace(str(folder), "OUT")
+    assert outs[1] == outs[2]
+    for path in sorted((tmp_path / "jobs1").iterdir()):
+        if path.suffix in (".csv", ".json"):
+            assert path.read_bytes() == (tmp_path / "jobs2" / path.name).read_bytes(), path.name
