@@ -11,9 +11,11 @@ the publish → apply latency of impedance messages.
 from __future__ import annotations
 
 import json
+import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -51,6 +53,12 @@ def run_services(out_dir: Path, duration_s: float, method: str, seed: int, port:
     direction by half of ``round_trip_s``, if > 0); returns their statistics and record paths."""
     return run_arms(out_dir, ("left",), duration_s, method, seed, follower_extra, leader_extra, timeout_s, round_trip_s,
                     ports={"left": port} if port else None)["left"]
+
+
+FOLLOWER_AFTER_LEADER_S = 0.5
+"""How long the followers go on after the last leader ended (plus half the round trip, the
+newest command still on its way) before they are stopped: their records then cover every
+leader sample they are compared with, and nobody waits out the rest of their duration."""
 
 
 def run_arms(out_dir: Path, arms: tuple[str, ...], duration_s: float, method: str, seed: int,
@@ -110,6 +118,11 @@ def run_arms(out_dir: Path, arms: tuple[str, ...], duration_s: float, method: st
             on_running({f"{role} {arm}": proc for role, group in (("follower", followers), ("leader", leaders),
                                                                   ("monitor", monitors)) for arm, proc in group.items()})
         for role, group in (("leader", leaders), ("follower", followers), ("monitor", monitors)):
+            if role == "follower":  # the leaders are done: what the followers did after them is not summarised
+                time.sleep(round_trip_s / 2 + FOLLOWER_AFTER_LEADER_S)
+                for proc in group.values():
+                    if proc.poll() is None:
+                        proc.send_signal(signal.SIGINT)  # ends the loop as its duration would: records and --stats written
             for arm, proc in group.items():
                 _, err = proc.communicate(timeout=timeout_s)
                 if proc.returncode != 0:

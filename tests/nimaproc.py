@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import time
@@ -47,6 +48,16 @@ def finish_all(*procs: subprocess.Popen, timeout_s: float = 60) -> None:
     """Wait for each service in turn to end its run by itself, and assert it exited cleanly."""
     for proc in procs:
         assert proc.wait(timeout=timeout_s) == 0, proc.stderr.read()
+
+
+def finish_then_interrupt(first: subprocess.Popen, *rest: subprocess.Popen, timeout_s: float = 60) -> None:
+    """Wait for ``first`` to end its run by itself, then end each of ``rest`` as its duration
+    would (SIGINT: its loop stops, its records and ``--stats`` are written), and assert that
+    every one exited cleanly: a service kept only to outlive another does not idle on."""
+    finish_all(first, timeout_s=timeout_s)
+    for proc in rest:
+        proc.send_signal(signal.SIGINT)
+    finish_all(*rest, timeout_s=timeout_s)
 
 
 def stop_all(*procs: subprocess.Popen | None) -> None:

@@ -10,7 +10,7 @@ import json
 import time
 
 import numpy as np
-from nimaproc import MEMORYLESS_TROCAR, run_nima, spawn, stop_all, wait_for_rendered_force
+from nimaproc import MEMORYLESS_TROCAR, finish_then_interrupt, run_nima, spawn, stop_all, wait_for_rendered_force
 
 from nima_app.services_demo import free_port
 from shared import protocol
@@ -106,8 +106,7 @@ def test_link_cut_for_two_seconds_recovers_by_itself(tmp_path) -> None:
         wait_for_rendered_force(tmp_path / "l.rec", above_n=0.3)
         cut_at = time.monotonic()
         relay.outage(OUTAGE_S)
-        assert leader.wait(timeout=60) == 0, leader.stderr.read()
-        assert follower.wait(timeout=60) == 0, follower.stderr.read()
+        finish_then_interrupt(leader, follower)
     finally:
         stop_all(follower, leader)
         relay.close()

@@ -14,7 +14,7 @@ import time
 import msgpack
 import numpy as np
 import zenoh
-from nimaproc import assert_mailbox_accounted, finish_all, spawn, stop_all
+from nimaproc import assert_mailbox_accounted, finish_then_interrupt, spawn, stop_all
 
 from follower.safety import TipLimits
 from nima_app.services_demo import free_port
@@ -80,7 +80,7 @@ def test_services_survive_a_rogue_peer_on_every_key(tmp_path) -> None:
                     sent[kind] += 1
                 step += 1
                 time.sleep(0.002)
-        finish_all(leader, follower)
+        finish_then_interrupt(leader, follower)
     finally:
         stop_all(follower, leader)
     f = json.loads((tmp_path / "f.json").read_text())
@@ -198,7 +198,7 @@ def test_a_flood_costs_each_drain_its_newest_few_and_oversized_payloads_never_ar
                         pub.put(blob)
                         sent[name] += 1
                 time.sleep(0.001)
-        finish_all(leader, follower)
+        finish_then_interrupt(leader, follower)
     finally:
         stop_all(follower, leader)
     f = json.loads((tmp_path / "f.json").read_text())

@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 import zenoh
 from compose_tools import COMPOSE, COMPOSE_TLS, DEPLOY, REQUIRED, normalized
-from nimaproc import run_nima, spawn, stop_all, wait_listening
+from nimaproc import finish_then_interrupt, run_nima, spawn, stop_all, wait_listening
 from pki import holder, make_pki, tls_flags
 from wire_tools import forged_model, forged_motion
 
@@ -144,8 +144,7 @@ def _run_way(pki: dict, args: dict[str, list[str]], tmp: Path, name: str, comman
             thread.start()
         for thread in threads:
             thread.join()
-        assert leader.wait(timeout=60) == 0, leader.stderr.read()
-        assert follower.wait(timeout=60) == 0, follower.stderr.read()
+        finish_then_interrupt(leader, follower)
     finally:
         stop_all(follower, leader)
     out = {role: json.loads(path.read_text()) for role, path in stats.items()}

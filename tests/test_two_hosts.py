@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import uuid
@@ -71,6 +72,7 @@ def test_services_on_two_hosts_over_their_own_addresses(two_hosts, tmp_path) -> 
         leader = subprocess.run(_in_ns(ns_l, "leader", "--connect", f"tcp/{FOLLOWER_IP}:7447", "--duration-s", "4",
                                        "--stats", str(tmp_path / "l.json")), capture_output=True, text=True, timeout=90)
         assert leader.returncode == 0, leader.stderr
+        follower.send_signal(signal.SIGINT)  # the leader is done: the follower ends as at its duration, --stats written
         assert follower.wait(timeout=60) == 0, follower.stderr.read()
     finally:
         if follower.poll() is None:
