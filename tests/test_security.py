@@ -44,6 +44,13 @@ def _follower(pki: dict, port: int, duration_s: float, stats: Path) -> subproces
     return proc
 
 
+def _interrupt(proc: subprocess.Popen, timeout_s: float = 30) -> None:
+    """End a service whose part is done as its duration would (SIGINT: --stats written)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    _finish(proc, timeout_s)
+
+
 def _finish(proc: subprocess.Popen, timeout_s: float = 30) -> None:
     try:
         assert proc.wait(timeout=timeout_s) == 0, proc.stderr.read()
@@ -94,7 +101,7 @@ def test_a_leader_with_a_ca_issued_certificate_drives_the_follower(pki, tmp_path
     leader = spawn("leader", "--connect", f"tls/localhost:{port}", *tls_flags(pki, "leader"), "--duration-s", "3",
                    "--wait-follower-s", "8", "--stats", str(tmp_path / "l.json"))
     _finish(leader)
-    _finish(follower)
+    _interrupt(follower)
     f_stats = json.loads((tmp_path / "f.json").read_text())
     l_stats = json.loads((tmp_path / "l.json").read_text())
     sent = l_stats["sent"]["nima/left/motion"][0]
@@ -113,7 +120,7 @@ def test_peers_without_a_ca_issued_certificate_reach_nothing(pki, tmp_path) -> N
     }
     follower = _follower(pki, port, 1.0 + 3.6 * len(attacks), tmp_path / "attacked.json")
     results = {name: _attack(options) for name, options in attacks.items()}
-    _finish(follower)
+    _interrupt(follower)
     attacked = json.loads((tmp_path / "attacked.json").read_text())
     for name, result in results.items():
         print(f"{name}: sent {result['sent']} motion, heard {result['heard']}, liveliness {result['tokens']}")
@@ -127,7 +134,7 @@ def test_peers_without_a_ca_issued_certificate_reach_nothing(pki, tmp_path) -> N
     follower = _follower(pki, port, 5.0, tmp_path / "control.json")
     d = pki["dir"]
     control = _attack(attacker_options(f"tls/localhost:{port}", d / "ca.crt", d / "leader.crt", d / "leader.key"))
-    _finish(follower)
+    _interrupt(follower)
     reached = json.loads((tmp_path / "control.json").read_text())
     print(f"leader's certificate: sent {control['sent']} motion, heard {control['heard']}, liveliness {control['tokens']}")
     assert control["heard"].get(keys.impedance("left"), 0) > 0
@@ -143,7 +150,7 @@ def test_a_watcher_certificate_may_watch_but_not_command(pki, tmp_path) -> None:
     follower = _follower(pki, port, 5.0, tmp_path / "watched.json")
     d = pki["dir"]
     watcher = _attack(attacker_options(f"tls/localhost:{port}", d / "ca.crt", d / "monitor.crt", d / "monitor.key"))
-    _finish(follower)
+    _interrupt(follower)
     watched = json.loads((tmp_path / "watched.json").read_text())
     print(f"monitor's certificate: sent {watcher['sent']} motion, heard {watcher['heard']}, obeyed {watched['motion_received']}")
     assert watcher["sent"] > 0
@@ -211,7 +218,7 @@ def _feed_the_leader(pki: dict, tmp_path: Path, sender: str) -> dict:
                 time.sleep(0.002)
         _finish(leader)
     finally:
-        _finish(follower)
+        _interrupt(follower)
     return json.loads((tmp_path / f"l-{sender}.json").read_text())
 
 
@@ -452,7 +459,7 @@ def test_a_tls_monitor_beside_the_follower_hears_no_motion(pki, tmp_path) -> Non
     try:
         _finish(leader)
         _finish(monitor)
-        _finish(follower)
+        _interrupt(follower)
     finally:
         for proc in (leader, monitor, follower):
             if proc.poll() is None:
