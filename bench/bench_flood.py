@@ -167,15 +167,9 @@ def intake_cost(backlogs=(1, 20, 100, 500), repeats: int = 200) -> dict[int, flo
 def render_tick_us() -> float:
     """This host's median nima+memory rendering tick (bench/bench_nima.py), for scale."""
     sys.path.insert(0, str(REPO / "bench"))
-    import contextlib
-    import io
-
     import bench_nima
 
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        bench_nima.bench_render(5000, "nima+memory")
-    return float(out.getvalue().split("median ")[1].split(" us")[0])
+    return bench_nima.render_tick_median_us(5000)
 
 
 def main(argv: list[str] | None = None) -> None:

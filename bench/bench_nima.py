@@ -131,7 +131,8 @@ def bench_layers(updates: int) -> None:
               f"change rule (publish=change) {1e6 * statistics.median(change[k]):7.1f} us")
 
 
-def bench_render(ticks: int, kind: str = "nima") -> None:
+def render_tick_samples(ticks: int, kind: str = "nima") -> tuple[tuple[int, int, int], list[float]]:
+    """The orders of the model rendered and each rendering tick [µs], sorted."""
     rec = synthesize(seed=0)
     kin = kinematics(rec.t_s, rec.pos_m, 30.0)
     inc = increment_basis(rec.t_s, kin, 0.3)
@@ -148,8 +149,19 @@ def bench_render(ticks: int, kind: str = "nima") -> None:
         renderer.step(j * 1e-3, model, 0.01, basis, float(np.linalg.norm(kin[k, 1])), True)
         samples.append((time.perf_counter_ns() - t0) / 1e3)
     samples.sort()
+    return model.orders, samples
+
+
+def render_tick_median_us(ticks: int = 20000, kind: str = "nima+memory") -> float:
+    """This host's median rendering tick [µs]: the scale other benches give their timings in."""
+    _, samples = render_tick_samples(ticks, kind)
+    return samples[len(samples) // 2]
+
+
+def bench_render(ticks: int, kind: str = "nima") -> None:
+    orders, samples = render_tick_samples(ticks, kind)
     med, p99 = samples[len(samples) // 2], samples[int(0.99 * len(samples))]
-    print(f"rendering tick, {kind} (orders {model.orders}, {ticks} ticks):")
+    print(f"rendering tick, {kind} (orders {orders}, {ticks} ticks):")
     print(f"  median {med:.1f} us, p99 {p99:.1f} us; share of a 1 kHz period: median {med / 1000:.1%}, p99 {p99 / 1000:.1%}")
 
 

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import shared  # noqa: F401  (one BLAS thread, as in the services)
 import argparse
-import contextlib
-import io
 import statistics
 import sys
 import time
@@ -102,22 +100,15 @@ def tick_totals(sections: dict[str, list[float]], service: str) -> list[float]:
     return [sum(parts) for parts in zip(*(sections[name] for name in SECTIONS[service]))]
 
 
-def render_tick_us() -> float:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import bench_nima
-
-    text = io.StringIO()
-    with contextlib.redirect_stdout(text):
-        bench_nima.bench_render(20000, "nima+memory")
-    return float(text.getvalue().split("median ")[1].split(" us")[0])
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--ticks", type=int, default=6000, help="ticks per run (default 6000; the first 1000 are not counted)")
     parser.add_argument("--repeat", type=int, default=3, help="runs (default 3)")
     args = parser.parse_args(argv)
-    tick_us = render_tick_us()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import bench_nima
+
+    tick_us = bench_nima.render_tick_median_us(20000)
     print(f"host: nima+memory rendering tick {tick_us:.1f} us (median, bench/bench_nima.py)")
     for _ in range(args.repeat):
         r = run(args.ticks)
