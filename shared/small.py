@@ -25,5 +25,6 @@ def norm(v: np.ndarray) -> float:
 
 
 def clip(v: np.ndarray, lo, hi) -> np.ndarray:
-    """``np.clip(v, lo, hi)`` for ``lo <= hi`` (scalars or arrays of v's shape); NaN stays NaN."""
+    """``np.clip(v, lo, hi)`` for ``lo <= hi`` (scalars or arrays that broadcast against v); NaN
+    stays NaN. Without ``np.clip``'s wrapper, which costs more than the arithmetic on small arrays."""
     return np.minimum(np.maximum(v, lo), hi)

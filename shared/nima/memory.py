@@ -55,6 +55,7 @@ import numpy as np
 
 from shared.nima.contact import ContactDetector
 from shared.nima.features import N_AXES
+from shared.small import clip
 
 _VELOCITY_SCALE_M_S = 0.01
 """Damping is fitted per 10 mm/s, so the unknowns are all of the order of newtons."""
@@ -270,26 +271,26 @@ def law_force_batch(law: MemoryLaw, pos_m: np.ndarray, vel_m_s: np.ndarray) -> n
 
     Row by row the same operations whatever the batch (so a row's force does not depend on the
     rows beside it). The arithmetic runs on (3, n) copies, one row per axis: numpy's inner loop
-    is then n long, not 3; minimum/maximum rather than ``np.clip``, whose wrapper costs more
-    than the arithmetic at these sizes."""
+    is then n long, not 3; ``shared.small.clip`` rather than ``np.clip``, whose wrapper costs
+    more than the arithmetic at these sizes."""
     p = _packed(law)
     u_m = np.asarray(pos_m, dtype=float) - p.anchor
     u = np.ascontiguousarray(u_m.T)
     du = np.ascontiguousarray(np.asarray(vel_m_s, dtype=float).T)
     x = (u - p.first[:, None]) / p.spacing[:, None]
-    k = np.minimum(np.maximum(np.floor(x).astype(int), 0), p.last_segment[:, None])
+    k = clip(np.floor(x).astype(int), 0, p.last_segment[:, None])
     frac = x - k
     at = k + p.start[:, None]
     stiffness = p.values[at] + frac * p.steps[at]
-    fb = np.minimum(np.maximum(frac, 0.0), 1.0)
+    fb = clip(frac, 0.0, 1.0)
     b = p.damping[at] + fb * p.damping_steps[at]
     coupling = np.stack([u_m @ c for c in p.coupling])  # the products as numpy forms them on rows of u
     cross = np.stack([u_m @ c for c in p.cross])
-    c = np.minimum(np.maximum(coupling, -p.max_stiffness[:, None]), 0.0)
-    out = np.minimum(np.maximum(stiffness - b * du + c * u + cross, p.force_lo[:, None]), p.force_hi[:, None])
+    c = clip(coupling, -p.max_stiffness[:, None], 0.0)
+    out = clip(stiffness - b * du + c * u + cross, p.force_lo[:, None], p.force_hi[:, None])
     normal = law.normal_axis
     if normal >= 0:
-        gate = np.minimum(np.maximum(law.normal_sign * out[normal] / law.contact_n, 0.0), 1.0)
+        gate = clip(law.normal_sign * out[normal] / law.contact_n, 0.0, 1.0)
         for j, axis in enumerate(law.axes):
             if j == normal:
                 continue
@@ -399,9 +400,10 @@ class MemoryIdentifier:
             wr = rows * weights[:, None]
             gram, cross = wr.T @ rows, wr.T @ force_n[:, i]
             # Only the columns the batch touches: adding the others' zeros would change nothing.
-            for (a0, a1), (c0, c1) in zip(blocks, _offsets(blocks)):
+            placed = list(zip(blocks, _offsets(blocks)))
+            for (a0, a1), (c0, c1) in placed:
                 self._cross[i, a0:a1] += cross[c0:c1]
-                for (b0, b1), (d0, d1) in zip(blocks, _offsets(blocks)):
+                for (b0, b1), (d0, d1) in placed:
                     self._gram[i, a0:a1, b0:b1] += gram[c0:c1, d0:d1]
         if self._in_contact:
             self._f_lo = np.minimum(self._f_lo, force_n.min(axis=0))
@@ -526,12 +528,12 @@ class MemoryIdentifier:
         h = cfg.knot_spacing_m
         theta = np.where(np.isfinite(theta), theta, 0.0)
         values = theta[: self._k]
-        slopes = np.minimum(np.maximum((values[1:] - values[:-1]) / h, -cfg.max_stiffness_n_m), 0.0)
+        slopes = clip((values[1:] - values[:-1]) / h, -cfg.max_stiffness_n_m, 0.0)
         r = int(np.argmax(weight))
         curve = np.concatenate([[0.0], np.cumsum(slopes * h)])
         curve += values[r] - curve[r]
-        curve = np.minimum(np.maximum(curve, -_MAX_KNOT_FORCE_N), _MAX_KNOT_FORCE_N)
-        damping = (np.minimum(np.maximum(theta[self._k : 2 * self._k] / _VELOCITY_SCALE_M_S, 0.0), cfg.max_damping_n_s_m)
+        curve = clip(curve, -_MAX_KNOT_FORCE_N, _MAX_KNOT_FORCE_N)
+        damping = (clip(theta[self._k : 2 * self._k] / _VELOCITY_SCALE_M_S, 0.0, cfg.max_damping_n_s_m)
                    if cfg.damping else np.zeros(self._k))
         # Bounded far inside the wire's limits: c is clamped to k_max when rendered anyway, and
         # a lateral force from another axis' u steeper than k_max is not a drag.

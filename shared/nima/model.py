@@ -15,6 +15,7 @@ import numpy as np
 from shared.motion import MotionDefinition, anchored_basis
 from shared.nima.memory import MemoryLaw, axis_force, coupling_stiffness, cross_force, lateral_gate, place_gate
 from shared.nima.features import DEFAULT_FEATURE_SCALE, N_AXES, N_QUANTITIES, augmented_state
+from shared.small import clip
 
 @dataclass(frozen=True)
 class AxisModel:
@@ -107,10 +108,10 @@ def window_force_batch(model: ImpedanceModel, bases: np.ndarray) -> np.ndarray:
     bases = np.asarray(bases, dtype=float)
     scale = np.asarray(model.feature_scale, dtype=float)
     out = np.empty((len(bases), N_AXES))
-    for i, axis in enumerate(model.axes):  # minimum/maximum: np.clip's wrapper costs more than its work here
-        x = np.minimum(np.maximum(bases[:, :, i], axis.support_lo), axis.support_hi) / scale
+    for i, axis in enumerate(model.axes):
+        x = clip(bases[:, :, i], axis.support_lo, axis.support_hi) / scale
         f = augmented_state(x, axis.order) @ np.asarray(axis.params, dtype=float)
-        out[:, i] = np.minimum(np.maximum(f, axis.force_lo_n), axis.force_hi_n)
+        out[:, i] = clip(f, axis.force_lo_n, axis.force_hi_n)
     return out
 
 
