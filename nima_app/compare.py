@@ -13,8 +13,7 @@ import numpy as np
 
 from follower.world import PHASES, synthesize
 from nima_app.metrics import kickback_ms_text
-from nima_app.offline import run_offline
-from nima_app.offline_cli import add_method_options, offline_config, summarize
+from nima_app.offline_cli import add_method_options, offline_config, run_reporting, summarize
 from shared.motion import MotionDefinition
 from shared.pool import run_jobs
 
@@ -51,10 +50,7 @@ def _variant(index: int, item: tuple, report) -> tuple[dict, object]:
     against the measured and the true force, and what it rendered; ``report(samples)`` as it goes."""
     name, options, round_trip_s, rec, true_force_n = item
     args = method_args(options + ["--round-trip-s", repr(round_trip_s)])
-    n = len(rec.t_s)
-    step = max(n // 200, 1)
-    result = run_offline(rec.t_s, rec.pos_m, rec.force_n, rec.held, offline_config(args),
-                         progress=lambda j: report(step) if j % step == step - 1 else None)
+    result = run_reporting(rec, offline_config(args), report)
     summary = summarize(rec, result, args)
     summary["vs_true"] = summarize(rec, result, args, reference_n=true_force_n, reference="true")["phases"]
     return summary, result

@@ -61,16 +61,20 @@ def offline_config(args: argparse.Namespace):
     )
 
 
+def run_reporting(rec, config, advance):
+    """``run_offline`` on a recording, calling ``advance(samples)`` about 200 times on the way."""
+    from nima_app.offline import run_offline
+
+    step = max(len(rec.t_s) // 200, 1)
+    return run_offline(rec.t_s, rec.pos_m, rec.force_n, rec.held, config,
+                       progress=lambda j: advance(step) if j % step == step - 1 else None)
+
+
 def run_with_progress(rec, config, label: str):
     from tqdm import tqdm
 
-    from nima_app.offline import run_offline
-
-    n = len(rec.t_s)
-    with tqdm(total=n, desc=label, unit="sample", disable=None, leave=False, mininterval=0.5) as bar:
-        step = max(n // 200, 1)
-        return run_offline(rec.t_s, rec.pos_m, rec.force_n, rec.held, config,
-                           progress=lambda j: bar.update(step) if j % step == step - 1 else None)
+    with tqdm(total=len(rec.t_s), desc=label, unit="sample", disable=None, leave=False, mininterval=0.5) as bar:
+        return run_reporting(rec, config, bar.update)
 
 
 def summarize(rec, result, args: argparse.Namespace, reference_n: np.ndarray | None = None,
