@@ -15,10 +15,14 @@ from follower.world import GRAVITY_M_S2, TrocarFriction
 from shared.geometry import matrix_from_quat
 
 
-class NominalCompensation:
-    def __init__(self, tool_mass_kg: float, trocar: TrocarFriction) -> None:
+class NominalTare:
+    """The sensor's offset from readings at rest, out of contact: the mean of reading − the
+    tool's nominal weight (sensor frame). The nominal compensation and a rig-independent TFE
+    (``follower.tfe.extractor``) tare alike, and ``follower.tfe.dataset`` tares its training
+    rigs the same way."""
+
+    def __init__(self, tool_mass_kg: float) -> None:
         self.tool_mass_kg = tool_mass_kg
-        self.trocar = trocar
         self.offset_n: np.ndarray | None = None
         self._tare_sum = np.zeros(3)
         self._tare_count = 0
@@ -37,6 +41,12 @@ class NominalCompensation:
         if self._tare_count == 0:
             raise RuntimeError("cannot tare without samples")
         self.offset_n = self._tare_sum / self._tare_count
+
+
+class NominalCompensation(NominalTare):
+    def __init__(self, tool_mass_kg: float, trocar: TrocarFriction) -> None:
+        super().__init__(tool_mass_kg)
+        self.trocar = trocar
 
     def extract(self, raw_n: np.ndarray, quat_wxyz: np.ndarray, tip_vel_m_s: np.ndarray,
                 tip_pos_m: np.ndarray | None = None) -> np.ndarray:

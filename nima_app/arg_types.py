@@ -11,19 +11,33 @@ import argparse
 import numpy as np
 
 
-def parse_orders(text: str) -> tuple[int, ...]:
-    """'1-5', '1,3,5' or '2' → orders; each in 1..5."""
-    orders: set[int] = set()
+def _whole_numbers(text: str, what: str) -> set[int]:
+    """'1-5', '1,3,5' or '2' → the numbers named."""
+    numbers: set[int] = set()
     try:
         for part in text.split(","):
             part = part.strip()
             if "-" in part:
                 lo, hi = (int(x) for x in part.split("-", 1))
-                orders.update(range(lo, hi + 1))
+                numbers.update(range(lo, hi + 1))
             else:
-                orders.add(int(part))
+                numbers.add(int(part))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"orders must look like 1-5 or 1,2,3, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"{what} must look like 1-5 or 1,2,3, got {text!r}") from None
+    return numbers
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """'1000-1007' or '3,5,9' → distinct non-negative seeds, ascending."""
+    seeds = _whole_numbers(text, "seeds")
+    if not seeds or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"seeds must be whole numbers >= 0, got {text!r}")
+    return tuple(sorted(seeds))
+
+
+def parse_orders(text: str) -> tuple[int, ...]:
+    """'1-5', '1,3,5' or '2' → orders; each in 1..5."""
+    orders = _whole_numbers(text, "orders")
     if not orders or min(orders) < 1 or max(orders) > 5:
         raise argparse.ArgumentTypeError(f"orders must lie in 1..5, got {text!r}")
     return tuple(sorted(orders))

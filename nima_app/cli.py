@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nima_app.arg_types import fraction, non_negative, non_negative_int, positive, positive_int, positive_list
+from nima_app.arg_types import fraction, non_negative, non_negative_int, positive, parse_seeds, positive_int, positive_list
 from nima_app.offline_cli import add_method_options, offline_config, run_with_progress, summarize
 from nima_app.round_trip_flags import retire, retire_one_way, retire_renamed
 from shared.pool import available_cpus
@@ -376,7 +376,8 @@ def cmd_train_tfe(args: argparse.Namespace) -> int:
 
     widths_m = tuple(v * 1e-6 for v in args.play_widths_um) if args.play_widths_um else None
     return run_train_tfe(args.out, args.json, args.data, args.quick, args.seed, args.with_velocity, args.split_block,
-                         args.rate_hz, widths_m, args.jobs)
+                         args.rate_hz, widths_m, args.jobs, rigs=args.rigs,
+                         command=" ".join(["nima", *sys.argv[1:]]) if sys.argv[1:2] == ["train-tfe"] else None)
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
@@ -620,7 +621,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="networks trained at once, one process each (default: every core this process may use, "
                         f"here {available_cpus()}); each network of an ensemble is seeded on its own, so the "
                         "models do not depend on it")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rigs", type=parse_seeds, metavar="SEEDS",
+                   help="train the temporal TFE alone (block split) across these simulated rigs (1000-1007 or 3,5,9), each "
+                        "drawing its tool, seal and offset, each tared at rest first: an extractor for any simulated rig, "
+                        "evaluated on the rig of --seed, which must not be one of them (how the shipped one is made)")
+    p.add_argument("--seed", type=int, default=0, help="the simulated rig (and the networks' starting weights; default 0)")
     p.set_defaults(func=cmd_train_tfe)
 
     p = sub.add_parser("monitor", help="watch an arm's keys from a third process and log them to rerun",

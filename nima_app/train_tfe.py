@@ -56,6 +56,8 @@ them the seal's breakaway range is visited only as segments start and stop, and 
 TFE underestimates its grip by 0.1 N across the shaft wherever the tip moves slower than
 3 mm/s in the lab's scenario."""
 EVAL_SETS = ("new_path", "fine_path", "no_contact")
+TARE_S = 0.2
+"""With ``--rigs``, each rig's tare at rest before its path (the follower's ``tare_s``)."""
 
 
 def error_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
@@ -92,6 +94,33 @@ def _predict(name: str, model, data: _Inputs) -> np.ndarray:
     return model.predict(data.thesis)
 
 
+def _concat(parts: list[_Inputs]) -> _Inputs:
+    """Several rigs' inputs as one data set (each part's history was made from its own stream)."""
+    join = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+    return _Inputs(join("thesis"), join("temporal"), join("rotations"), join("x"), join("vel"), join("y"))
+
+
+def code_version() -> str:
+    """The package's version and, in a git checkout, its commit (``+dirty`` with local changes)."""
+    import subprocess
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        text = version("nima-teleop")
+    except PackageNotFoundError:
+        text = "unknown"
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return text
+    if commit.returncode != 0:
+        return text
+    return f"{text}+git.{commit.stdout.strip()}" + ("+dirty" if dirty.returncode == 0 and dirty.stdout.strip() else "")
+
+
 def _subset(data: _Inputs, rows: np.ndarray) -> _Inputs:
     pick = lambda a: None if a is None else a[rows]  # noqa: E731
     return _Inputs(data.thesis[rows], pick(data.temporal), pick(data.rotations), data.x[rows], data.vel[rows], data.y[rows])
@@ -99,9 +128,14 @@ def _subset(data: _Inputs, rows: np.ndarray) -> _Inputs:
 
 def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None = None, quick: bool = False,
                   seed: int = 0, with_velocity: bool = False, split_block: int = 100, rate_hz: float = 2000.0,
-                  play_widths_m: tuple[float, ...] | None = None, jobs: int | None = None) -> int:
+                  play_widths_m: tuple[float, ...] | None = None, jobs: int | None = None,
+                  rigs: tuple[int, ...] | None = None, command: str | None = None) -> int:
     """``jobs``: networks trained at once, one process each (None: every core this process may
-    use); the results do not depend on it."""
+    use); the results do not depend on it. ``rigs``: train the temporal TFE alone, on the block
+    split, across these simulated rigs' draws (each tared at rest first, ``TARE_S``), and
+    evaluate it on the rig of ``seed``, which must not be one of them: the rig-independent
+    extractor the package ships (``follower/tfe/models/``). ``command``: the command line, for
+    the file's provenance."""
     from follower.tfe.baseline import PhysicsBaseline
     from follower.tfe.dataset import load_csv, simulate
     from follower.tfe.features import HistorySpec
@@ -123,9 +157,19 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
         return fail(f"--out {out}: cannot write: {exc.strerror or exc}")
     if out.is_dir():
         return fail(f"--out {out}: cannot write: it is a folder")
+    if rigs is not None and data:
+        return fail("--rigs trains on simulated rigs: it does not take --data")
+    if rigs is not None and seed in rigs:
+        return fail(f"--seed {seed} is the rig the extractor is evaluated on: it must not be one of --rigs")
+    tare_s = TARE_S if rigs is not None else 0.0
     try:
         if data:
             dataset = load_csv(data, rate_hz=rate_hz)
+        elif rigs is not None:
+            per_rig = (QUICK_SAMPLES if quick else SAMPLES) // len(rigs)
+            print(f"nima train-tfe: simulating {len(rigs)} rigs, {per_rig} samples each", file=sys.stderr, flush=True)
+            parts = [simulate(samples=per_rig, seed=r, fine_share=FINE_SHARE, tare_s=tare_s) for r in rigs]
+            dataset = parts[0]
         else:
             dataset = simulate(samples=QUICK_SAMPLES if quick else SAMPLES, seed=seed, fine_share=FINE_SHARE)
     except ValueError as exc:
@@ -138,14 +182,20 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     if spec is None:
         print("nima train-tfe: the data has no tip position (px_m,py_m,pz_m): the temporal TFE is not trained", file=sys.stderr)
 
-    sets = {"data": _inputs(dataset, with_velocity, spec)}
+    if rigs is not None:
+        sets = {"data": _concat([_inputs(part, with_velocity, spec) for part in parts])}
+    else:
+        sets = {"data": _inputs(dataset, with_velocity, spec)}
     if not data:
-        # Other paths on the same simulated rig: generalisation.
+        # Other paths on the same simulated rig (with --rigs, on a rig outside them): generalisation.
         n_other = 1_200 if quick else 5_000
-        sets["new_path"] = _inputs(simulate(samples=n_other, seed=seed, contact=True, path_seed=seed + 98), with_velocity, spec)
+        sets["new_path"] = _inputs(simulate(samples=n_other, seed=seed, contact=True, path_seed=seed + 98, tare_s=tare_s),
+                                   with_velocity, spec)
         sets["fine_path"] = _inputs(simulate(samples=n_other, seed=seed, contact=True, path_seed=seed + 97,
-                                             fine_share=FINE_SHARE), with_velocity, spec)
-        sets["no_contact"] = _inputs(simulate(samples=n_other, seed=seed, contact=False, path_seed=seed + 99), with_velocity, spec)
+                                             fine_share=FINE_SHARE, tare_s=tare_s), with_velocity, spec)
+        sets["no_contact"] = _inputs(simulate(samples=n_other, seed=seed, contact=False, path_seed=seed + 99, tare_s=tare_s),
+                                     with_velocity, spec)
+    n_samples = len(sets["data"].y)
 
     def config_for(name: str, block: int) -> TFEConfig:
         shape = dict(hidden_layers=3, linear_skip=True, members=1 if quick else TEMPORAL_MEMBERS) if name == "temporal" else {}
@@ -157,7 +207,7 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
         y = np.einsum("nji,nj->ni", full.rotations, full.y) if name == "temporal" else full.y  # sensor frame
         return TrainTask(x, y, config_for(name, block), spec if name == "temporal" else None)
 
-    report: dict = {"samples": len(dataset), "split_block": split_block,
+    report: dict = {"samples": n_samples, "split_block": split_block,
                     "inputs": {"thesis": "force, quaternion" + (", tip velocity" if with_velocity else ""),
                                "temporal": spec.to_dict() if spec is not None else None},
                     "extractors": {}}
@@ -167,6 +217,10 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     if "physics" in names and not has_velocity:
         names.remove("physics")
     splits = (("block", split_block), ("random", 1))
+    if rigs is not None:  # the rig-independent extractor alone
+        names, splits = ["temporal"], (("block", split_block),)
+        report["rigs"] = list(rigs)
+        report["evaluated_on_rig"] = seed
     # The thesis' deep network on the random split runs longest: started first, it does not keep
     # one core busy alone at the end.
     fits = [(name, split, block) for split, block in reversed(splits) for name in reversed(names) if name != "physics"]
@@ -179,7 +233,7 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     for split, block in splits:
         for name in names:
             if name == "physics":
-                part = split_indices(len(dataset), TFEConfig().split, seed, block)
+                part = split_indices(n_samples, TFEConfig().split, seed, block)
                 model = PhysicsBaseline.fit(dataset.x[part.train], dataset.y[part.train], dataset.tip_vel_m_s[part.train])
                 entry = {"mass_kg": model.mass_kg}
             else:
@@ -207,6 +261,8 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
         for name, path in paths.items():
             if name == "physics":
                 saved[name].save(path)
+            elif rigs is not None:
+                save_model(path, _rig_independent(curves[name].params, rigs, seed, quick, split_block, command))
             else:
                 save_model(path, curves[name].params)
     except OSError as exc:
@@ -231,6 +287,33 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     print(f"wrote {', '.join(str(p) for p in paths.values())}, {', '.join(str(f) for f in figures)}"
           + (f" and {json_path}" if json_path else ""))
     return 0
+
+
+def _rig_independent(params, rigs: tuple[int, ...], seed: int, quick: bool, split_block: int, command: str | None):
+    """The network of ``--rigs`` with its tare and how it was made."""
+    from dataclasses import replace
+
+    from follower.tfe.features import FEATURE_LAYOUT
+    from follower.world import WorldConfig
+
+    provenance = {
+        "command": command or f"nima train-tfe --rigs {','.join(str(r) for r in rigs)} --seed {seed}"
+                              + (" --quick" if quick else "") + f" --split-block {split_block}",
+        "rig": "simulated",
+        "rig_seeds": list(rigs),
+        "path_seeds": [r + 1000 for r in rigs],
+        "evaluated_on_rig": seed,
+        "samples_per_rig": (QUICK_SAMPLES if quick else SAMPLES) // len(rigs),
+        "fine_share": FINE_SHARE,
+        "tare_s": TARE_S,
+        "world": {"tool_mass_kg": WorldConfig().tool_mass_kg, "spread": WorldConfig().spread,
+                  "bias_max_n": WorldConfig().bias_max_n, "trocar_law": WorldConfig().trocar_law},
+        "training": dict(params.config),
+        "history": params.history,
+        "feature_layout": FEATURE_LAYOUT,
+        "code_version": code_version(),
+    }
+    return replace(params, tare={"kind": "nominal-weight", "tool_mass_kg": WorldConfig().tool_mass_kg}, provenance=provenance)
 
 
 def _train_networks(tasks: list, labels: list[str], jobs: int, train_many) -> list:

@@ -86,8 +86,19 @@ def write_json(path: str | Path, obj) -> None:
 
 
 def save_npz(path: str | Path, **arrays) -> None:
-    """``numpy.savez`` of ``arrays``, atomically, creating the file's folder if needed."""
+    """``numpy.savez`` of ``arrays`` (``numpy.load`` reads it), atomically, creating the file's
+    folder if needed. Unlike ``numpy.savez`` the members carry a fixed time and come in the
+    order given, so the same arrays give the same bytes."""
+    import zipfile
+
     import numpy as np
 
+    def write(handle) -> None:
+        with zipfile.ZipFile(handle, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as archive:
+            for name, value in arrays.items():
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                with archive.open(info, "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    write_atomically(path, lambda h: np.savez(h, **arrays), binary=True)
+    write_atomically(path, write, binary=True)

@@ -60,6 +60,9 @@ class TFEDataset:
     """Every sensor sample the data set's samples were taken from (None: no history known)."""
     stream_rows: np.ndarray | None = None
     """(n,) the row of ``stream`` each sample is, ascending."""
+    tared_offset_n: np.ndarray | None = None
+    """The offset a nominal tare found before the path (``simulate(tare_s=…)``), already
+    subtracted from every sensor reading of ``x`` and ``stream``; None: the readings are raw."""
 
     def __len__(self) -> int:
         return len(self.x)
@@ -81,7 +84,7 @@ class TFEDataset:
 
 def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: WorldConfig | None = None,
              every: int = 16, segment_s: float = 0.4, path_seed: int | None = None, fine_share: float = 0.0,
-             fine_span_m: float = FINE_SPAN_M) -> TFEDataset:
+             fine_span_m: float = FINE_SPAN_M, tare_s: float = 0.0) -> TFEDataset:
     """The thesis' experiment (2) on the simulated world: ``samples`` at 2 kHz / ``every``.
 
     ``seed`` picks the world (its true tissue, trocar, tool and sensor parameters: the rig);
@@ -95,9 +98,28 @@ def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: 
     where the tip is. The workspace's segments average about 125 mm/s and pass through the
     seal's Stribeck range (a few mm/s) only as they start and stop, too briefly for its
     bristles to settle; handling tissue moves the tip by millimetres at a few mm/s, turning
-    often, where the seal grips with its breakaway force."""
+    often, where the seal grips with its breakaway force.
+
+    ``tare_s`` > 0: first the tool rests at home for that long and the sensor is tared as the
+    follower tares it (``follower.tip_force.NominalTare``: the nominal tool weight, not the
+    rig's); every reading after is kept with that offset subtracted (``tared_offset_n``). That
+    is what a network must learn from to serve rigs it was not trained on: their offsets (up to
+    ±2 N) are then known to it only through the tare, as they are to the follower."""
     world_cfg = world or WorldConfig()
     sim = SurgicalWorld(world_cfg, seed=seed)
+    offset = None
+    if tare_s > 0.0:
+        from follower.tip_force import NominalTare
+
+        tare = NominalTare(world_cfg.tool_mass_kg)
+        home_tip = np.array(world_cfg.home_tip_m)
+        for _ in range(max(1, int(round(tare_s * world_cfg.rate_hz)))):
+            sim.command_tip(home_tip)
+            sim.step()
+            raw, robot = sim.read_sensor()
+            tare.add_tare_sample(raw, robot.quat_wxyz)
+        tare.finish_tare()
+        offset = tare.offset_n
     rng = np.random.default_rng(seed + 1000 if path_seed is None else path_seed)
     home = np.array(world_cfg.home_tip_m)
     low_z = -0.010 if contact else 0.003
@@ -129,10 +151,12 @@ def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: 
                 break
         start = target
     quat_s = continuous_quaternions(quat_s)
+    if offset is not None:
+        raw_s -= offset
     rows = np.arange(every - 1, total, every)
     x = np.hstack([raw_s[rows], quat_s[rows]])
     stream = TFEStream(float(world_cfg.rate_hz), raw_s, quat_s, vel_s, pos_s)
-    return TFEDataset(x, y, vel_s[rows].copy(), stream, rows)
+    return TFEDataset(x, y, vel_s[rows].copy(), stream, rows, offset)
 
 
 def save_csv(path: str | Path, data: TFEDataset) -> None:

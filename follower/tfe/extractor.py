@@ -5,8 +5,11 @@ temporal TFE, which keeps its own history (``follower.tfe.features``) and must t
 called once per sensor sample, in order, at the rate it was trained for. ``PhysicsExtractor``
 runs a fitted physics baseline. ``load_extractor`` opens either kind of file.
 
-Both were fitted on readings of a particular rig, offset included, so there is nothing to tare;
-quaternion signs are kept continuous sample to sample, as in training.
+A network fitted on readings of a particular rig learnt its offset, so there is nothing to tare.
+A rig-independent one (a ``tare`` in its file: trained across rig draws, ``nima train-tfe
+--rigs``) reads tared readings: the follower tares it at rest as it tares the nominal
+compensation (``follower.tip_force.NominalTare``), and it subtracts that offset from every
+reading. Quaternion signs are kept continuous sample to sample, as in training.
 """
 
 from __future__ import annotations
@@ -31,6 +34,13 @@ class _NothingToTare:
 class TFEExtractor(_NothingToTare):
     def __init__(self, model: NumpyTFE) -> None:
         self.model = model
+        tare = model.params.tare
+        self._tare = None
+        if tare is not None:
+            from follower.tip_force import NominalTare
+
+            self._tare = NominalTare(float(tare["tool_mass_kg"]))
+        self._offset_n = np.zeros(3)
         self._last_quat: np.ndarray | None = None
         self._x = np.zeros(model.n_inputs)
         self.features = None
@@ -48,8 +58,30 @@ class TFEExtractor(_NothingToTare):
     def temporal(self) -> bool:
         return self.features is not None
 
+    @property
+    def tared(self) -> bool:
+        return self._tare is None or self._tare.tared
+
+    def add_tare_sample(self, raw_n: np.ndarray, quat_wxyz: np.ndarray) -> None:
+        if self._tare is not None:
+            self._tare.add_tare_sample(raw_n, quat_wxyz)
+
+    def finish_tare(self) -> None:
+        if self._tare is not None:
+            self._tare.finish_tare()
+            self._offset_n = self._tare.offset_n
+
+    @property
+    def offset_n(self) -> np.ndarray:
+        """The offset subtracted from every reading (zero for a network that learnt its rig's)."""
+        return self._offset_n
+
     def extract(self, raw_n: np.ndarray, quat_wxyz: np.ndarray, tip_vel_m_s: np.ndarray,
                 tip_pos_m: np.ndarray | None = None) -> np.ndarray:
+        if not self.tared:
+            raise RuntimeError("tare the sensor before extracting forces")
+        if self._tare is not None:
+            raw_n = raw_n - self._offset_n
         if self.features is not None:
             if tip_pos_m is None:
                 raise ValueError("the temporal TFE needs the tip position of every sample")

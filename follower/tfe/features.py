@@ -47,6 +47,10 @@ import numpy as np
 
 SAMPLE_WIDTH = 12
 """Force (3), velocity (3), gravity's direction (3), position (3)."""
+FEATURE_LAYOUT = "sample12+window-means+plays/1"
+"""The name of this module's feature layout: the order and meaning of a feature vector's entries
+given a ``HistorySpec``. A model file records the layout it was trained on
+(``inference.load_params`` refuses one made for another); change the name with the layout."""
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,17 @@ Export format: one ``.npz`` archive (read with ``allow_pickle=False``) holding
                     TFE's ``HistorySpec`` (``follower.tfe.features``): the inputs are then its
                     feature vectors, made from the samples before, and the outputs the tip
                     force in the sensor frame
+    tare_json       (version 3, optional) ``null`` for a network that learnt its rig's offset,
+                    or ``{"kind": "nominal-weight", "tool_mass_kg": m}``: it reads tared
+                    readings, the follower tares its sensor at rest first (``NominalTare``), so
+                    it serves any rig of its kind, whatever its offset
+    provenance_json (version 3, optional) how the file was made: the command, its
+                    configuration, the data's seeds, the code version, the feature layout
+                    (``features.FEATURE_LAYOUT``), the rig kind (``"simulated"`` or a real
+                    rig's) and ``content_sha256``, the hash of every other entry
+                    (``content_sha256``), which ``load_params`` checks
+
+The archive is written with fixed member times: the same model gives the same bytes.
 
 The network is y_n = W{L-1} · relu(… relu(W0 · x_n + b0) …) + b{L-1} (+ S · x_n). ``NumpyTFE`` folds the
 normalisations into the first and the last layer and the biases into the matrices once, at
@@ -26,7 +37,9 @@ stacked product per layer, instead of a matrix that is mostly zeros.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,9 +50,11 @@ import numpy as np
 from shared.files import save_npz
 
 FORMAT_NAME = "nima-tfe"
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
-"""Version 1 files have no ``history_json``: memoryless networks."""
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
+"""Version 1 files have no ``history_json``: memoryless networks; version 2 none of
+``tare_json`` and ``provenance_json``."""
+TARE_KINDS = ("nominal-weight",)
 N_INPUTS = 7
 """The thesis' inputs: sensor force (3) and quaternion (4)."""
 INPUT_WIDTHS = (7, 10)
@@ -81,8 +96,21 @@ class TFEParams:
     skip: np.ndarray | None = None
     """(3, inputs) a linear path from the normalised inputs to the normalised outputs, added to
     the last layer's (None: none, as in the thesis' network)."""
+    tare: Mapping[str, Any] | None = None
+    """How the inputs' force readings are tared (``tare_json``); None: raw, the rig's offset learnt."""
+    provenance: Mapping[str, Any] | None = None
+    """How the file was made (``provenance_json``); None: not recorded."""
 
     def __post_init__(self) -> None:
+        if self.tare is not None:
+            tare = dict(self.tare)
+            mass = tare.get("tool_mass_kg")
+            if tare.get("kind") not in TARE_KINDS or isinstance(mass, bool) or not isinstance(mass, (int, float)) \
+                    or not (math.isfinite(mass) and mass > 0):
+                raise ValueError(f"TFE model: tare must be {{'kind': 'nominal-weight', 'tool_mass_kg': > 0}}, got {self.tare!r}")
+            object.__setattr__(self, "tare", tare)
+        if self.provenance is not None:
+            object.__setattr__(self, "provenance", dict(self.provenance))
         if len(self.weights) == 0:
             raise ValueError("TFE model: no layers")
         if len(self.weights) != len(self.biases):
@@ -131,10 +159,8 @@ class TFEParams:
         return tuple(w.shape[0] for w in self.weights[:-1])
 
 
-def save_model(path: str | Path, params: TFEParams) -> None:
-    """Write ``params`` to ``path`` (an ``.npz`` archive, written atomically; the name is kept
-    as given, no suffix is added)."""
-    path = Path(path)
+def _content_arrays(params: TFEParams) -> dict[str, np.ndarray]:
+    """Every entry of the file but ``provenance_json``."""
     arrays: dict[str, np.ndarray] = {
         "format": np.array(FORMAT_NAME),
         "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
@@ -149,6 +175,30 @@ def save_model(path: str | Path, params: TFEParams) -> None:
         arrays[f"b{i}"] = b
     if params.skip is not None:
         arrays["skip"] = params.skip
+    if params.tare is not None:
+        arrays["tare_json"] = np.array(json.dumps(params.tare, sort_keys=True))
+    return arrays
+
+
+def content_sha256(params: TFEParams) -> str:
+    """The hash of a model's content: each entry but the provenance, by name, its dtype, shape
+    and bytes (what ``provenance_json`` names as ``content_sha256``)."""
+    h = hashlib.sha256()
+    for name, arr in sorted(_content_arrays(params).items()):
+        arr = np.ascontiguousarray(arr)
+        h.update(f"{name}|{arr.dtype.str}|{arr.shape}|".encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()
+
+
+def save_model(path: str | Path, params: TFEParams) -> None:
+    """Write ``params`` to ``path`` (an ``.npz`` archive, written atomically; the name is kept
+    as given, no suffix is added). A provenance gets the content's hash."""
+    path = Path(path)
+    arrays = _content_arrays(params)
+    if params.provenance is not None:
+        provenance = {**params.provenance, "content_sha256": content_sha256(params)}
+        arrays["provenance_json"] = np.array(json.dumps(provenance, sort_keys=True))
     save_npz(path, **arrays)
 
 
@@ -198,15 +248,52 @@ def load_params(path: str | Path) -> TFEParams:
             history = json.loads(scalar("history_json"))
         except (TypeError, json.JSONDecodeError):
             raise ValueError(f"{path}: history_json is not valid JSON") from None
+    tare = provenance = None
+    if version >= 3:
+        tare = _json_entry(path, data, "tare_json", scalar)
+        provenance = _json_entry(path, data, "provenance_json", scalar)
     try:
-        return TFEParams(
+        params = TFEParams(
             weights=tuple(data[f"W{i}"] for i in range(n_layers)),
             biases=tuple(data[f"b{i}"] for i in range(n_layers)),
             x_mean=data["x_mean"], x_std=data["x_std"], y_mean=data["y_mean"], y_std=data["y_std"],
             config=config, history=history, skip=data.get("skip") if version >= 2 else None,
+            tare=tare, provenance=provenance,
         )
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
+    if provenance is not None:
+        _check_provenance(path, params)
+    return params
+
+
+def _json_entry(path: Path, data: dict, key: str, scalar) -> Any:
+    """An optional JSON entry: None when absent or ``null``; a JSON object otherwise."""
+    if key not in data:
+        return None
+    try:
+        value = json.loads(scalar(key))
+    except (TypeError, json.JSONDecodeError):
+        raise ValueError(f"{path}: {key} is not valid JSON") from None
+    if value is not None and not isinstance(value, dict):
+        raise ValueError(f"{path}: {key} is not a JSON object")
+    return value
+
+
+def _check_provenance(path: Path, params: TFEParams) -> None:
+    """A file that says how it was made must be what it says: its content hash, and for a
+    temporal TFE the feature layout this code makes (one line naming what differs)."""
+    from follower.tfe.features import FEATURE_LAYOUT
+
+    prov = params.provenance
+    recorded = prov.get("content_sha256")
+    if recorded is not None and recorded != content_sha256(params):
+        raise ValueError(f"{path}: its content does not match its content_sha256 {str(recorded)[:12]}…: the file was altered")
+    if params.history is not None:
+        layout = prov.get("feature_layout")
+        if layout != FEATURE_LAYOUT:
+            raise ValueError(f"{path}: made for feature layout {layout!r}, this code makes {FEATURE_LAYOUT!r} "
+                             f"(remake it with the command in its provenance)")
 
 
 def _folded(params: TFEParams) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray | None]:
