@@ -157,6 +157,7 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
         return fail(f"--out {out}: cannot write: {exc.strerror or exc}")
     if out.is_dir():
         return fail(f"--out {out}: cannot write: it is a folder")
+    version = code_version()  # the code as it is when training starts
     if rigs is not None and data:
         return fail("--rigs trains on simulated rigs: it does not take --data")
     if rigs is not None and seed in rigs:
@@ -262,7 +263,7 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
             if name == "physics":
                 saved[name].save(path)
             elif rigs is not None:
-                save_model(path, _rig_independent(curves[name].params, rigs, seed, quick, split_block, command))
+                save_model(path, _rig_independent(curves[name].params, rigs, seed, quick, split_block, command, version))
             else:
                 save_model(path, curves[name].params)
     except OSError as exc:
@@ -289,7 +290,8 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     return 0
 
 
-def _rig_independent(params, rigs: tuple[int, ...], seed: int, quick: bool, split_block: int, command: str | None):
+def _rig_independent(params, rigs: tuple[int, ...], seed: int, quick: bool, split_block: int, command: str | None,
+                     version: str):
     """The network of ``--rigs`` with its tare and how it was made."""
     from dataclasses import replace
 
@@ -311,7 +313,7 @@ def _rig_independent(params, rigs: tuple[int, ...], seed: int, quick: bool, spli
         "training": dict(params.config),
         "history": params.history,
         "feature_layout": FEATURE_LAYOUT,
-        "code_version": code_version(),
+        "code_version": version,
     }
     return replace(params, tare={"kind": "nominal-weight", "tool_mass_kg": WorldConfig().tool_mass_kg}, provenance=provenance)
 
