@@ -73,10 +73,13 @@ class FollowerServiceConfig:
     replay`` shows it."""
     publish: str = "change"
     """``fixed``: every model at 100 Hz; ``change``: only perceptible changes, plus a keep-alive."""
-    extractor: str = "nominal"
-    """``nominal`` (tare, nominal weight and friction), ``gravity`` (a fitted gravity model in
-    ``gravity_model``, nominal friction) or ``tfe`` (a file from ``nima train-tfe`` in ``tfe_model``: the
-    temporal or the thesis network, or the physics baseline)."""
+    extractor: str = "auto"
+    """``auto`` (the default: on the simulated rig the shipped temporal TFE, trained across rig
+    draws; on hardware ``nominal``), ``nominal`` (tare, nominal weight and friction),
+    ``gravity`` (a fitted gravity model in ``gravity_model``, nominal friction) or ``tfe`` (a
+    file from ``nima train-tfe`` in ``tfe_model``: the temporal or the thesis network, or the
+    physics baseline; on the simulated rig, without ``tfe_model``, the shipped one). A real rig
+    refuses a TFE made on the simulated one."""
     gravity_model: str | None = None
     tfe_model: str | None = None
     zeroing: ZeroingConfig = field(default_factory=ZeroingConfig)
@@ -130,23 +133,35 @@ def make_rig(config: FollowerServiceConfig) -> Rig:
     return RIGS[config.rig](config)
 
 
+EXTRACTORS = ("auto", "nominal", "gravity", "tfe")
+
+
 def make_extractor(config: FollowerServiceConfig):
-    """The tip-force extractor the configuration names; ValueError if its file is missing."""
-    if config.extractor == "nominal":
+    """The tip-force extractor the configuration names; ValueError if its file is missing, or
+    if a real rig is given a TFE made on the simulated one."""
+    kind = config.extractor
+    if kind == "auto":
+        kind = "tfe" if config.rig == "sim" else "nominal"
+    if kind == "nominal":
         return NominalCompensation(config.world.tool_mass_kg, config.world.trocar)
-    if config.extractor == "gravity":
+    if kind == "gravity":
         from follower.gravity import GravityCompensation, GravityModel
 
         if not config.gravity_model:
             raise ValueError("extractor 'gravity' needs gravity_model (a file written by GravityModel.save)")
         return GravityCompensation(GravityModel.load(config.gravity_model), config.world.trocar)
-    if config.extractor == "tfe":
-        from follower.tfe.extractor import load_extractor
+    if kind == "tfe":
+        from follower.tfe.extractor import load_extractor, trained_on_simulated_rig
 
-        if not config.tfe_model:
-            raise ValueError("extractor 'tfe' needs tfe_model (train one with nima train-tfe)")
-        return load_extractor(config.tfe_model)
-    raise ValueError(f"extractor must be nominal, gravity or tfe, got {config.extractor!r}")
+        if not config.tfe_model and config.rig != "sim":
+            raise ValueError("extractor 'tfe' on a real rig needs tfe_model, a network trained on that rig's recordings "
+                             "(nima train-tfe --data; README, Tip-force extraction)")
+        extractor = load_extractor(config.tfe_model or None)
+        if config.rig != "sim" and trained_on_simulated_rig(extractor):
+            raise ValueError(f"tfe_model {config.tfe_model}: trained on the simulated rig, it cannot serve a real one: "
+                             "train one on this rig's recordings (nima train-tfe --data)")
+        return extractor
+    raise ValueError(f"extractor must be one of {', '.join(EXTRACTORS)}, got {config.extractor!r}")
 
 
 def run_follower(session, config: FollowerServiceConfig, stop: threading.Event | None = None, on_status=None) -> dict:

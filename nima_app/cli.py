@@ -517,11 +517,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jitter-s", type=non_negative, default=0.0, help="extra delay per message, uniform in [0, J] [s] (default 0)")
     p.add_argument("--loss", type=fraction, default=0.0, help="share of messages lost on each link (default 0)")
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel (default 2)")
-    p.add_argument("--extractor", choices=("nominal", "tfe", "true", "true+noise"), default="nominal",
-                   help="the follower's tip force: nominal compensation (default), a trained extractor (--tfe-model), "
+    p.add_argument("--extractor", choices=("tfe", "nominal", "true", "true+noise"), default="tfe",
+                   help="the follower's tip force: a trained extractor (default: the shipped temporal TFE, trained across "
+                        "simulated rigs, or --tfe-model), nominal compensation (the tool's nominal weight and the memoryless "
+                        "trocar law, which the default world's seal does not follow), "
                         "the world's true tip force (to see what extraction costs), or true+noise: the true force plus "
                         "the sensor's white noise (--noise-n), the best any extractor could do with this sensor")
-    p.add_argument("--tfe-model", help="for --extractor tfe, a file from nima train-tfe (trained for the same --seed): "
+    p.add_argument("--tfe-model", help="for --extractor tfe, instead of the shipped model, a file from nima train-tfe "
+                                       "(one trained on one rig serves that rig: the same --seed): "
                                        "OUT.npz (the temporal TFE), OUT.thesis.npz (the thesis' network) or OUT.physics.npz "
                                        "(the physics baseline)")
     p.add_argument("--trocar", choices=("seal", "coulomb-viscous"), default="seal",

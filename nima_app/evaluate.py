@@ -140,7 +140,7 @@ class _Tally:
 def run_eval(scenario: str = "peg-transfer", seed: int = 0, round_trips_s: tuple[float, ...] = (0.0, 0.05, 0.3, 1.0),
              methods: tuple[str, ...] = METHODS, jobs: int = 2, keep_series: bool = False,
              progress: Progress | None = None, noise_n: float | None = None,
-             jitter_s: float = 0.0, loss: float = 0.0, extractor: str = "nominal",
+             jitter_s: float = 0.0, loss: float = 0.0, extractor: str = "tfe",
              tfe_model: str | None = None, trocar_law: str = "seal", zeroing: bool = True,
              noise_draw: int = 0) -> tuple[dict, dict]:
     """Every method at every round trip; returns (report, series keyed by (method, round trip)).
@@ -150,8 +150,10 @@ def run_eval(scenario: str = "peg-transfer", seed: int = 0, round_trips_s: tuple
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIOS)}")
     noise_n = WorldConfig().noise_n if noise_n is None else float(noise_n)
-    if extractor == "tfe" and not tfe_model:
-        raise ValueError("extractor 'tfe' needs a model: --tfe-model MODEL.npz (from nima train-tfe)")
+    if extractor == "tfe":
+        from follower.tfe.extractor import load_extractor
+
+        load_extractor(tfe_model or None)  # a bad or missing file fails here, before any run starts
     replace(WorldConfig(), trocar_law=trocar_law, noise_draw=noise_draw)  # bad values fail here, before any run starts
     work = [(scenario, seed, m, d, keep_series, noise_n, jitter_s, loss, extractor, tfe_model, trocar_law, zeroing, noise_draw)
             for d in round_trips_s for m in methods]
@@ -168,7 +170,7 @@ def run_eval(scenario: str = "peg-transfer", seed: int = 0, round_trips_s: tuple
         "round_trips_s": list(round_trips_s),
         "link": {"each_direction": "half the round trip", "jitter_s": jitter_s, "loss": loss},
         "extractor": extractor,
-        **({"tfe_model": str(tfe_model)} if extractor == "tfe" else {}),
+        **({"tfe_model": str(tfe_model) if tfe_model else SHIPPED} if extractor == "tfe" else {}),
         "trocar": trocar_law,
         "zeroing": zeroing,
         "results": results,
@@ -180,6 +182,8 @@ def _mae_text(stats: dict, width: int) -> str:
     return f"{stats['mae_n']:{width}.3f}" if stats["mae_n"] is not None else f"{'-':>{width}s}"
 
 
+SHIPPED = "shipped"
+"""The report's ``tfe_model`` for the package's own simulated-rig TFE."""
 ORACLES = ("true", "true+noise")
 """Extractors that read the world's tip force: nothing to zero."""
 
@@ -187,7 +191,8 @@ ORACLES = ("true", "true+noise")
 def format_table(report: dict) -> str:
     extractor = report.get("extractor", "nominal")
     if extractor == "tfe":
-        extractor = f"tfe {report.get('tfe_model')}"
+        model = report.get("tfe_model")
+        extractor = "the shipped temporal TFE (trained across simulated rigs)" if model == SHIPPED else f"tfe {model}"
     draw = report.get("noise_draw", 0)
     lines = [f"scenario {report['scenario']}, seed {report['seed']}{f', noise draw {draw}' if draw else ''}; MAE of |rendered − reference| [N] per phase "
              f"(sensor noise floor {report['noise_floor_mae_n']:.3f} N)",

@@ -45,12 +45,15 @@ class LabConfig:
     seed: int = 0
     publish: str = "change"
     """The follower's publication: every model (``fixed``) or perceptible changes (``change``)."""
-    extractor: str = "nominal"
-    """Tip force from the sensor: ``nominal`` (offset, weight and friction removed with nominal
-    parameters), ``tfe`` (the network in ``tfe_model``), ``true`` (the world's noise-free tip
-    force, to measure what extraction costs) or ``true+noise`` (that force plus the sensor's
-    white noise: what the best extractor for this sensor would give)."""
+    extractor: str = "tfe"
+    """Tip force from the sensor: ``tfe`` (the network in ``tfe_model``; by default the shipped
+    temporal TFE, trained across simulated rigs), ``nominal`` (offset, weight and friction
+    removed with nominal parameters), ``true`` (the world's noise-free tip force, to measure
+    what extraction costs) or ``true+noise`` (that force plus the sensor's white noise: what the
+    best extractor for this sensor would give)."""
     tfe_model: str | None = None
+    """For ``tfe``: a file from ``nima train-tfe``; None: the shipped one
+    (``follower.tfe.extractor.SHIPPED_SIM_MODEL``)."""
     zeroing: ZeroingConfig = field(default_factory=ZeroingConfig)
     """The sensor's offset re-estimated while the tool is free (not for ``true``)."""
     world: WorldConfig = field(default_factory=WorldConfig)
@@ -127,8 +130,6 @@ def _extractor(config: LabConfig, world: SurgicalWorld):
     if config.extractor == "nominal":
         extractor = NominalCompensation(config.world.tool_mass_kg, config.world.trocar)
     elif config.extractor == "tfe":
-        if not config.tfe_model:
-            raise ValueError("extractor 'tfe' needs tfe_model (train one with nima train-tfe)")
         from follower.tfe.extractor import load_extractor
 
         extractor = load_extractor(config.tfe_model)

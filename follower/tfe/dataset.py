@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from follower.world import SurgicalWorld, WorldConfig, smootherstep
+from follower.world import GRAVITY_M_S2, SurgicalWorld, WorldConfig, smootherstep
 from shared.geometry import continuous_quaternions
 
 CSV_INPUTS = ("fx_robot_n", "fy_robot_n", "fz_robot_n", "qw", "qx", "qy", "qz")
@@ -82,6 +82,13 @@ class TFEDataset:
         return features_of_stream(spec, st.raw_n, st.quat_wxyz, st.tip_vel_m_s, st.tip_pos_m, rows=self.stream_rows)
 
 
+def gravity_directions(quat_wxyz: np.ndarray) -> np.ndarray:
+    """(n, 3) gravity's direction in the sensor frame, Rᵀ (0, 0, −1), for (n, 4) quaternions."""
+    q = quat_wxyz / np.linalg.norm(quat_wxyz, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return -np.stack([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)], axis=1)
+
+
 def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: WorldConfig | None = None,
              every: int = 16, segment_s: float = 0.4, path_seed: int | None = None, fine_share: float = 0.0,
              fine_span_m: float = FINE_SPAN_M, tare_s: float = 0.0) -> TFEDataset:
@@ -102,9 +109,11 @@ def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: 
 
     ``tare_s`` > 0: first the tool rests at home for that long and the sensor is tared as the
     follower tares it (``follower.tip_force.NominalTare``: the nominal tool weight, not the
-    rig's); every reading after is kept with that offset subtracted (``tared_offset_n``). That
-    is what a network must learn from to serve rigs it was not trained on: their offsets (up to
-    ±2 N) are then known to it only through the tare, as they are to the follower."""
+    rig's); every reading after is kept with that offset subtracted (``tared_offset_n``), and
+    with the weight's error away from the tare pose (the rig's tool mass is not the nominal
+    one), which the follower learns while the tool is free. That is what a network must learn
+    from to serve rigs it was not trained on: their offsets (up to ±2 N) and weights are then
+    known to it only through the tare and the weight tracking, as they are to the follower."""
     world_cfg = world or WorldConfig()
     sim = SurgicalWorld(world_cfg, seed=seed)
     offset = None
@@ -113,13 +122,17 @@ def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: 
 
         tare = NominalTare(world_cfg.tool_mass_kg)
         home_tip = np.array(world_cfg.home_tip_m)
+        tare_quats = []
         for _ in range(max(1, int(round(tare_s * world_cfg.rate_hz)))):
             sim.command_tip(home_tip)
             sim.step()
             raw, robot = sim.read_sensor()
             tare.add_tare_sample(raw, robot.quat_wxyz)
+            tare_quats.append(robot.quat_wxyz)
         tare.finish_tare()
         offset = tare.offset_n
+        tare_gravity_s = gravity_directions(np.array(tare_quats)).mean(axis=0)
+        tare_gravity_s /= np.linalg.norm(tare_gravity_s)
     rng = np.random.default_rng(seed + 1000 if path_seed is None else path_seed)
     home = np.array(world_cfg.home_tip_m)
     low_z = -0.010 if contact else 0.003
@@ -153,6 +166,12 @@ def simulate(samples: int = 25_000, seed: int = 0, contact: bool = True, world: 
     quat_s = continuous_quaternions(quat_s)
     if offset is not None:
         raw_s -= offset
+        # What the follower's weight tracking (``follower.zeroing.WeightTracking``) removes once
+        # it has learnt the tool's weight: the weight's error away from the tare pose. Trained
+        # without it, a network would learn an average over the rigs' tool masses.
+        dm_n = (sim.tool_mass_kg - world_cfg.tool_mass_kg) * float(-GRAVITY_M_S2[2])
+        gravity_s = gravity_directions(quat_s)
+        raw_s -= dm_n * (gravity_s - tare_gravity_s)
     rows = np.arange(every - 1, total, every)
     x = np.hstack([raw_s[rows], quat_s[rows]])
     stream = TFEStream(float(world_cfg.rate_hz), raw_s, quat_s, vel_s, pos_s)

@@ -165,6 +165,11 @@ class TemporalFeatures:
         """Per width, the play's state along sensor x, y, z [m]."""
 
     @property
+    def rotation_rows(self) -> tuple[float, ...]:
+        """World ← sensor at the newest sample, row by row (9 floats)."""
+        return self._r
+
+    @property
     def rotation(self) -> np.ndarray:
         """World ← sensor at the newest sample (a new array)."""
         return np.array(self._r).reshape(3, 3)
