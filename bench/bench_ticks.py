@@ -4,8 +4,9 @@
 
 The follower's tick as its service runs it on the simulated rig: the newest motion command
 decoded and applied, then two 2 kHz sensor samples, each the arm's bounded target, the
-simulated world's step and sensor reading, and ``FollowerPipeline.step`` (tip force, motion
-basis; identification in its own process, as in the service). The leader's tick: the models
+simulated world's step and sensor reading, and ``FollowerPipeline.step`` (tip force from the
+default extractor, the shipped temporal TFE; motion basis; identification in its own process,
+as in the service). The leader's tick: the models
 that arrived decoded, the simulated handle and hand advanced and read, ``LeaderPipeline.step``
 (rendering, the motion message) and the force commanded. Printed per run: each tick's mean and
 median [µs] and the share of it the simulated parts take (the world; the hand), which a real
@@ -25,7 +26,7 @@ import time
 from pathlib import Path
 
 from follower.pipeline import FollowerPipeline, follower_config_for
-from follower.tip_force import NominalCompensation
+from follower.service import FollowerServiceConfig, make_extractor
 from follower.world import SurgicalWorld, WorldConfig
 from follower.zeroing import ZeroingConfig, with_zeroing
 from leader.devices.sim import HandConfig, SimDeviceConfig, SimHapticDevice, SimOperatorHand
@@ -48,7 +49,7 @@ def run(ticks: int) -> dict[str, list[float]]:
     """Per tick [s], after the first 1000 (the tare and the first models): each of ``SECTIONS``."""
     cfg = WorldConfig()
     world = SurgicalWorld(cfg, seed=0)
-    extractor = with_zeroing(NominalCompensation(cfg.tool_mass_kg, cfg.trocar), ZeroingConfig(), 1.0 / cfg.rate_hz)
+    extractor = with_zeroing(make_extractor(FollowerServiceConfig()), ZeroingConfig(), 1.0 / cfg.rate_hz)  # the default
     follower = FollowerPipeline(follower_config_for("nima", home_tip_m=cfg.home_tip_m), extractor,
                                 stamp_ns=protocol.WallStamps(), background=True)
     device = SimHapticDevice(SimDeviceConfig(), SimOperatorHand(HandConfig(), PegTransfer().path))

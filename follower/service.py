@@ -71,6 +71,12 @@ class FollowerServiceConfig:
     """Record every message sent and received, the tip force and the arm's targets to this file
     as they happen (``shared/recording.py``): readable up to ~50 ms before a crash; ``nima
     replay`` shows it."""
+    record_sensor: bool = False
+    """With ``session_record``: every sensor sample too, the raw reading (sensor frame), the
+    orientation, the tip's velocity and position and, where the rig knows it, the reference tip
+    force (the simulated world's own; a real rig has none unless a reference sensor is read
+    beside it): what ``nima tfe-data`` turns into a training set for ``nima train-tfe --data``.
+    Five records a sample, so a recording grows by about 1 MB a second."""
     publish: str = "change"
     """``fixed``: every model at 100 Hz; ``change``: only perceptible changes, plus a keep-alive."""
     extractor: str = "auto"
@@ -225,7 +231,9 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
     knows_truth = rig.true_tip_force_n is not None
     samples = 0
     rec = open_recorder(config.session_record, "follower", config.arm, {"method": config.method, "rig": config.rig,
-                                                                         "extractor": config.extractor, "seed": config.seed})
+                                                                         "extractor": config.extractor, "seed": config.seed,
+                                                                         "sensor_rate_hz": rig.rate_hz})
+    record_sensor = config.record_sensor and config.session_record is not None
     keys_out = {"impedance": keys.impedance(config.arm), "force": keys.force(config.arm)}
     motion_key = keys.motion(config.arm)
 
@@ -295,6 +303,8 @@ def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPi
                 rec.measured(now, "tip_force_n", pipeline.tip_force_n)
                 if target is not None:
                     rec.measured(now, "target_m", target)
+                if record_sensor:
+                    _record_sensor(rec, now, raw, robot, rig.true_tip_force_n if knows_truth else None)
                 for kind, payload in out:
                     publishers[kind].put(payload)
                     rec.sent(now, keys_out[kind], payload)
@@ -401,6 +411,18 @@ def identification_health(counts: dict) -> list[str]:
         return [f"identification kept up with {100 * fraction:.0f} % of its {counts['windows']} windows "
                 f"({counts['held_back']} held back while it was busy)"]
     return []
+
+
+SENSOR_SERIES = ("raw_force_n", "quat_wxyz", "tip_vel_m_s", "tip_pos_m")
+"""The per-sample series ``record_sensor`` writes, and ``REFERENCE_SERIES`` where the rig has it."""
+REFERENCE_SERIES = "reference_tip_force_n"
+
+
+def _record_sensor(rec, t_s: float, raw, robot, reference) -> None:
+    for name, value in zip(SENSOR_SERIES, (raw, robot.quat_wxyz, robot.tip_vel_m_s, robot.tip_pos_m)):
+        rec.measured(t_s, name, value)
+    if reference is not None:
+        rec.measured(t_s, REFERENCE_SERIES, reference)
 
 
 def _save_recording(path: str, t_s: list, measured: list, true: list | None, target: list) -> None:

@@ -9,6 +9,7 @@ Subcommands:
   leader     the leader service (zenoh)
   calibrate  the follower's gravity/offset model, or the frames of two sensors
   train-tfe  train the tip-force extractor network and export it for the follower
+  tfe-data   a follower's session recording (with record_sensor) as a training set for train-tfe
   monitor    watch an arm's keys and log them to rerun
   relay      a TCP relay that delays a link
   replay     a session recording: summary, plot, rerun file
@@ -380,6 +381,12 @@ def cmd_train_tfe(args: argparse.Namespace) -> int:
                          command=" ".join(["nima", *sys.argv[1:]]) if sys.argv[1:2] == ["train-tfe"] else None)
 
 
+def cmd_tfe_data(args: argparse.Namespace) -> int:
+    from nima_app.tfe_data import run_tfe_data
+
+    return run_tfe_data(args.session, args.out)
+
+
 def cmd_estop(args: argparse.Namespace) -> int:
     from nima_app.estop import send_estop
 
@@ -595,6 +602,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="the simulated rig")
     p.add_argument("--path-seed", type=int, default=1, help="the manoeuvre's waypoints")
     p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("tfe-data", help="a follower's session recording as a training set for nima train-tfe --data",
+                       description="Writes the sensor samples of a follower's session recording (nima follower "
+                                   "--session-record FILE --set record_sensor=true: the raw reading, orientation, tip "
+                                   "velocity and position and the reference tip force of every sample) as the CSV that "
+                                   "nima train-tfe --data reads, one row per sample. A real rig's reference force comes "
+                                   "from a sensor at the tip read beside it; the simulated rig records its own.")
+    p.add_argument("session", help="the follower's session recording")
+    p.add_argument("--out", required=True, help="the CSV to write")
+    p.set_defaults(func=cmd_tfe_data)
 
     p = sub.add_parser("train-tfe", help="train the tip-force extractors (torch) and export them for the follower",
                        description="Trains the temporal TFE (the current sample, a 40 ms history and hysteresis states; "

@@ -262,10 +262,8 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
         for name, path in paths.items():
             if name == "physics":
                 saved[name].save(path)
-            elif rigs is not None:
-                save_model(path, _rig_independent(curves[name].params, rigs, seed, quick, split_block, command, version))
             else:
-                save_model(path, curves[name].params)
+                save_model(path, _with_provenance(curves[name].params, rigs, data, seed, quick, split_block, command, version))
     except OSError as exc:
         return fail(f"cannot write {exc.filename or out}: {exc.strerror or exc}")
     # The keys the report had before: the saved network's block-split figures and the baseline's.
@@ -290,32 +288,42 @@ def run_train_tfe(out_model: str, json_path: str | None = None, data: str | None
     return 0
 
 
-def _rig_independent(params, rigs: tuple[int, ...], seed: int, quick: bool, split_block: int, command: str | None,
-                     version: str):
-    """The network of ``--rigs`` with its tare and how it was made."""
+def _with_provenance(params, rigs: tuple[int, ...] | None, data: str | None, seed: int, quick: bool, split_block: int,
+                     command: str | None, version: str):
+    """A network with how it was made; the network of ``--rigs`` with its tare too."""
     from dataclasses import replace
 
     from follower.tfe.features import FEATURE_LAYOUT
     from follower.world import WorldConfig
 
+    world = WorldConfig()
     provenance = {
-        "command": command or f"nima train-tfe --rigs {','.join(str(r) for r in rigs)} --seed {seed}"
-                              + (" --quick" if quick else "") + f" --split-block {split_block}",
-        "rig": "simulated",
-        "rig_seeds": list(rigs),
-        "path_seeds": [r + 1000 for r in rigs],
-        "evaluated_on_rig": seed,
-        "samples_per_rig": (QUICK_SAMPLES if quick else SAMPLES) // len(rigs),
-        "fine_share": FINE_SHARE,
-        "tare_s": TARE_S,
-        "world": {"tool_mass_kg": WorldConfig().tool_mass_kg, "spread": WorldConfig().spread,
-                  "bias_max_n": WorldConfig().bias_max_n, "trocar_law": WorldConfig().trocar_law},
+        "command": command or "nima train-tfe" + (f" --rigs {','.join(str(r) for r in rigs)}" if rigs else "")
+                              + (f" --data {data}" if data else "") + f" --seed {seed}" + (" --quick" if quick else "")
+                              + f" --split-block {split_block}",
+        "rig": "recording" if data else "simulated",
         "training": dict(params.config),
         "history": params.history,
-        "feature_layout": FEATURE_LAYOUT,
         "code_version": version,
     }
-    return replace(params, tare={"kind": "nominal-weight", "tool_mass_kg": WorldConfig().tool_mass_kg}, provenance=provenance)
+    if params.history is not None:
+        provenance["feature_layout"] = FEATURE_LAYOUT
+    if data:
+        provenance["data"] = str(data)
+    else:
+        samples = QUICK_SAMPLES if quick else SAMPLES
+        provenance.update({
+            "rig_seeds": list(rigs) if rigs else [seed],
+            "path_seeds": [r + 1000 for r in rigs] if rigs else [seed + 1000],
+            "samples_per_rig": samples // len(rigs) if rigs else samples,
+            "fine_share": FINE_SHARE,
+            "world": {"tool_mass_kg": world.tool_mass_kg, "spread": world.spread, "bias_max_n": world.bias_max_n,
+                      "trocar_law": world.trocar_law},
+        })
+    if rigs is None:
+        return replace(params, provenance=provenance)
+    provenance.update({"evaluated_on_rig": seed, "tare_s": TARE_S})
+    return replace(params, tare={"kind": "nominal-weight", "tool_mass_kg": world.tool_mass_kg}, provenance=provenance)
 
 
 def _train_networks(tasks: list, labels: list[str], jobs: int, train_many) -> list:

@@ -153,13 +153,16 @@ def test_follower_service_extractor_choice(tmp_path) -> None:
     from follower.service import FollowerServiceConfig, make_extractor
     from follower.tip_force import NominalCompensation
 
-    assert isinstance(make_extractor(FollowerServiceConfig()), NominalCompensation)
-    with pytest.raises(ValueError, match="needs tfe_model"):
-        make_extractor(FollowerServiceConfig(extractor="tfe"))
+    from follower.tfe.extractor import TFEExtractor
+
+    assert isinstance(make_extractor(FollowerServiceConfig(extractor="nominal")), NominalCompensation)
+    assert isinstance(make_extractor(FollowerServiceConfig(extractor="tfe")), TFEExtractor)  # the shipped one
     with pytest.raises(ValueError, match="needs gravity_model"):
         make_extractor(FollowerServiceConfig(extractor="gravity"))
-    with pytest.raises(ValueError, match="must be nominal"):
+    with pytest.raises(ValueError, match="must be one of auto, nominal, gravity, tfe"):
         make_extractor(FollowerServiceConfig(extractor="magic"))
+    with pytest.raises(ValueError, match="no such file"):
+        make_extractor(FollowerServiceConfig(extractor="tfe", tfe_model=str(tmp_path / "absent.npz")))
 
 
 def test_a_network_may_take_the_tip_velocity_as_well(tmp_path) -> None:

@@ -149,3 +149,59 @@ def test_an_offset_drifting_during_a_session_is_followed_and_contact_is_never_ze
     err_contact_off = np.abs(np.array([f - t for f, t in contact_off[-hold:]])).mean(axis=0)
     assert err_contact_on.max() < 0.06 and err_contact_on.max() < err_contact_off.max()
     assert zeroed.updates > 0
+
+
+# --- the tool's weight, learnt while free (the rig-independent TFE's) ----------------------------
+
+from follower.zeroing import G_N_KG, WeightTracking, WeightTrackingConfig  # noqa: E402
+from shared.geometry import matrix_from_quat  # noqa: E402
+
+
+def _tilt(angle_rad: float, axis: int) -> np.ndarray:
+    q = np.zeros(4)
+    q[0], q[1 + axis] = np.cos(angle_rad / 2), np.sin(angle_rad / 2)
+    return q
+
+
+def _weight_run(tracker: WeightTracking, mass_error_kg: float, quats, tip_force_n=(0.0, 0.0, 0.0), seed: int = 0):
+    """What a tared TFE reads with the tool ``mass_error_kg`` off its nominal weight: the weight
+    error away from the tare pose (upright), less the tracker's correction, plus noise."""
+    rng = np.random.default_rng(seed)
+    g0 = np.array([0.0, 0.0, -1.0])
+    for q in quats:
+        rot = matrix_from_quat(q)
+        g = rot.T @ np.array([0.0, 0.0, -1.0])
+        applied = np.array(tracker.correction_n(tuple(g)))
+        excess_s = mass_error_kg * G_N_KG * (g - g0) - applied + rng.normal(0.0, 0.01, 3)
+        force_world = rot @ excess_s + np.asarray(tip_force_n)
+        tracker.observe(force_world.tolist(), tuple(rot.reshape(-1).tolist()), tuple(g), tuple(applied))
+
+
+def test_the_weight_is_learnt_from_free_motion_through_several_poses() -> None:
+    tracker = WeightTracking(0.8, WeightTrackingConfig(), DT_S)
+    tracker.set_tare_pose((0.0, 0.0, -1.0))
+    angles = 0.2 * np.sin(np.linspace(0.0, 6 * np.pi, 8000))  # ±11° about x and y, 4 s
+    quats = [_tilt(a, 0) if i % 2 else _tilt(a, 1) for i, a in enumerate(angles)]
+    _weight_run(tracker, 0.06, quats)
+    assert tracker.mass_error_kg == pytest.approx(0.06, abs=0.01)
+    # The correction then cancels what the weight's error reads across the shaft when tilted.
+    g = tuple(matrix_from_quat(_tilt(0.2, 0)).T @ np.array([0.0, 0.0, -1.0]))
+    expected = 0.06 * G_N_KG * (np.array(g) - np.array([0.0, 0.0, -1.0]))
+    np.testing.assert_allclose(tracker.correction_n(g), expected, atol=0.02)
+
+
+def test_at_one_pose_or_in_contact_the_weight_stays_nominal() -> None:
+    still = WeightTracking(0.8, WeightTrackingConfig(), DT_S)
+    still.set_tare_pose((0.0, 0.0, -1.0))
+    _weight_run(still, 0.06, [_tilt(0.0, 0)] * 8000)  # upright throughout: nothing tells weight from offset
+    assert abs(still.mass_error_kg) < 1e-3
+    pressed = WeightTracking(0.8, WeightTrackingConfig(), DT_S)
+    pressed.set_tare_pose((0.0, 0.0, -1.0))
+    angles = 0.2 * np.sin(np.linspace(0.0, 6 * np.pi, 8000))
+    _weight_run(pressed, 0.06, [_tilt(a, 0) for a in angles], tip_force_n=(0.0, 0.0, 0.3))  # in contact: never free
+    assert pressed.samples == 0 and pressed.mass_error_kg == 0.0
+    # However wrong what it is shown, it stays within its bound (a gate that lets everything in).
+    wild = WeightTracking(0.8, WeightTrackingConfig(free_force_n=100.0), DT_S)
+    wild.set_tare_pose((0.0, 0.0, -1.0))
+    _weight_run(wild, 1.0, [_tilt(a, 0) for a in angles])
+    assert wild.samples > 0 and wild.mass_error_kg == pytest.approx(0.2 * 0.8)
