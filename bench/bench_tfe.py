@@ -10,7 +10,9 @@ numpy (what the follower runs) and in torch eager.
 * temporal: ``TFEExtractor.extract`` of a temporal TFE as ``nima train-tfe`` makes it (its
   members, 3 × 64 ReLU with a linear path each, random weights, averaged in one network): the
   feature vector from the sample and its history (``follower.tfe.features``), the forward pass
-  and the turn into the world frame — all of what the follower pays per sample.
+  and the turn into the world frame — all of what the follower pays per sample;
+* shipped: the same for the shipped TFE (``follower/tfe/models/sim_temporal.npz``), with its
+  tare subtracted and its weight tracking (the random samples here are rarely "free").
 
 All run interleaved in the same process on the same samples, one call per sample, as in the
 follower's 2 kHz loop (a 500 µs period). The ratios to the thesis' numpy pass are what to read;
@@ -60,6 +62,12 @@ def main(argv: list[str] | None = None) -> None:
                          np.zeros(spec.width), np.ones(spec.width), np.zeros(3), np.ones(3)).eval()
                for _ in range(temporal_cfg.members)]
     temporal_extractor = TFEExtractor(NumpyTFE(ensemble_params([export_params(m, temporal_cfg, spec) for m in members])))
+    from follower.tfe.extractor import load_extractor
+
+    shipped = load_extractor()  # the simulated rig's default: tared, and its weight learnt while free
+    for k in range(400):
+        shipped.add_tare_sample(raw[k], quat[k])
+    shipped.finish_tare()
 
     def run_thesis_numpy() -> float:
         t0 = time.perf_counter()
@@ -74,12 +82,15 @@ def main(argv: list[str] | None = None) -> None:
                 thesis(torch.from_numpy(xi).float()).numpy()
         return (time.perf_counter() - t0) / n * 1e6
 
-    def run_temporal() -> float:
-        extract = temporal_extractor.extract
+    def per_sample_us(extractor) -> float:
+        extract = extractor.extract
         t0 = time.perf_counter()
         for k in range(n):
             extract(raw[k], quat[k], vel[k], pos[k])
         return (time.perf_counter() - t0) / n * 1e6
+
+    def run_temporal() -> float:
+        return per_sample_us(temporal_extractor)
 
     # Same answers first (float32 torch vs float64 numpy).
     with torch.inference_mode():
@@ -87,7 +98,11 @@ def main(argv: list[str] | None = None) -> None:
     got = np.array([thesis_np.predict(xi) for xi in x[:200]])
     rel = float(np.max(np.abs(got - ref)) / np.max(np.abs(ref)))
 
-    runs = {"thesis, numpy": run_thesis_numpy, "thesis, torch eager": run_thesis_torch, "temporal, extract": run_temporal}
+    def run_shipped() -> float:
+        return per_sample_us(shipped)
+
+    runs = {"thesis, numpy": run_thesis_numpy, "thesis, torch eager": run_thesis_torch, "temporal, extract": run_temporal,
+            "shipped, extract": run_shipped}
     for run in runs.values():  # warm-up
         run()
     times: dict[str, list[float]] = {name: [] for name in runs}

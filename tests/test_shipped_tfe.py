@@ -134,3 +134,19 @@ def test_a_real_rig_refuses_the_simulated_tfe_in_one_line(tmp_path: Path) -> Non
     assert run.returncode != 0
     lines = [line for line in run.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "trained on the simulated rig" in lines[0], run.stderr
+
+
+def test_the_remake_command_makes_a_file_of_its_kind_within_bounds(tmp_path: Path) -> None:
+    """The shipped file's command, shortened (``--quick``, two rigs): a remade file is checked by
+    its bounds and what it says of itself, not by its bytes, which differ across hosts."""
+    pytest.importorskip("torch")
+    from nima_app.train_tfe import run_train_tfe
+
+    out, report = tmp_path / "m.npz", tmp_path / "m.json"
+    assert run_train_tfe(str(out), str(report), quick=True, rigs=(1000, 1001), jobs=1) == 0
+    params = load_params(out)
+    assert params.tare == {"kind": "nominal-weight", "tool_mass_kg": 0.8}
+    assert params.provenance["rig_seeds"] == [1000, 1001] and params.provenance["evaluated_on_rig"] == 0
+    new_path = json.loads(report.read_text())["extractors"]["temporal"]["block"]["new_path"]["mae_n"]
+    assert max(new_path) < 0.12, new_path  # one network, 40 epochs; the nominal compensation's z: 0.2 N
+    assert run_train_tfe(str(out), None, quick=True, rigs=(0, 1), jobs=1) == 2  # the rig it is judged on is not one of them
