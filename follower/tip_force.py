@@ -31,6 +31,11 @@ class NominalTare:
     def tared(self) -> bool:
         return self.offset_n is not None
 
+    @property
+    def samples(self) -> int:
+        """Tare samples taken so far."""
+        return self._tare_count
+
     def add_tare_sample(self, raw_n: np.ndarray, quat_wxyz: np.ndarray) -> None:
         """A reading taken with the tool at rest and out of contact: offset = reading − weight."""
         rot = matrix_from_quat(quat_wxyz)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from follower.world import GRAVITY_M_S2
 from shared.geometry import matrix_from_quat
 
 
@@ -47,12 +48,19 @@ class ZeroingConfig:
     """The largest correction, per axis, from the offset at the tare."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.enabled, bool):
-            raise ValueError(f"zeroing.enabled must be true or false, got {self.enabled!r}")
-        for name in ("free_force_n", "slow_m_s", "dwell_s", "time_constant_s", "max_rate_n_s", "max_correction_n"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"zeroing.{name} must be a positive number, got {value!r}")
+        _check_switch_and_positives(self, "zeroing", ("free_force_n", "slow_m_s", "dwell_s", "time_constant_s",
+                                                      "max_rate_n_s", "max_correction_n"))
+
+
+def _check_switch_and_positives(config, prefix: str, names: tuple[str, ...]) -> None:
+    """``config.enabled`` a bool and each of ``names`` a positive finite number; ValueError
+    naming ``prefix.name`` otherwise."""
+    if not isinstance(config.enabled, bool):
+        raise ValueError(f"{prefix}.enabled must be true or false, got {config.enabled!r}")
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise ValueError(f"{prefix}.{name} must be a positive number, got {value!r}")
 
 
 class OffsetZeroing:
@@ -128,12 +136,8 @@ class WeightTrackingConfig:
     """Free samples between two solutions of the 4 × 4 normal equations."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.enabled, bool):
-            raise ValueError(f"weight_tracking.enabled must be true or false, got {self.enabled!r}")
-        for name in ("free_force_n", "dwell_s", "memory_s", "prior_mass_kg", "prior_offset_n", "max_mass_fraction"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"weight_tracking.{name} must be a positive number, got {value!r}")
+        _check_switch_and_positives(self, "weight_tracking", ("free_force_n", "dwell_s", "memory_s", "prior_mass_kg",
+                                                              "prior_offset_n", "max_mass_fraction"))
         if isinstance(self.solve_every, bool) or not isinstance(self.solve_every, int) or self.solve_every < 1:
             raise ValueError(f"weight_tracking.solve_every must be a positive whole number, got {self.solve_every!r}")
 
@@ -218,5 +222,5 @@ class WeightTracking:
         return {"mass_kg": round(self.nominal_mass_kg + self.mass_error_kg, 4), "free_samples": self.samples}
 
 
-G_N_KG = 9.81
-"""Gravity's magnitude, as ``follower.world.GRAVITY_M_S2`` has it."""
+G_N_KG = float(-GRAVITY_M_S2[2])
+"""Gravity's magnitude [N/kg]."""

@@ -77,14 +77,14 @@ class TFEExtractor(_NothingToTare):
     def add_tare_sample(self, raw_n: np.ndarray, quat_wxyz: np.ndarray) -> None:
         if self._tare is not None:
             self._tare.add_tare_sample(raw_n, quat_wxyz)
-            self._tare_gravity += _gravity_direction(quat_wxyz)
+            self._tare_gravity += _gravity_direction(quat_wxyz)  # a tuple, added elementwise
 
     def finish_tare(self) -> None:
         if self._tare is not None:
             self._tare.finish_tare()
             self._offset_n = self._tare.offset_n
             if self.weight is not None:
-                g = self._tare_gravity / max(self._tare._tare_count, 1)
+                g = self._tare_gravity / max(self._tare.samples, 1)
                 self.weight.set_tare_pose(tuple((g / np.linalg.norm(g)).tolist()))
 
     @property
@@ -100,7 +100,7 @@ class TFEExtractor(_NothingToTare):
         if self._tare is not None:
             raw_n = raw_n - self._offset_n
             if weight is not None:
-                gravity = tuple(_gravity_direction(quat_wxyz).tolist())
+                gravity = _gravity_direction(quat_wxyz)
                 applied = weight.correction_n(gravity)
                 raw_n = raw_n - applied
         if self.features is not None:
@@ -123,12 +123,13 @@ class TFEExtractor(_NothingToTare):
         return np.asarray(self.model.predict(self._x), dtype=float).copy()
 
 
-def _gravity_direction(quat_wxyz) -> np.ndarray:
+def _gravity_direction(quat_wxyz) -> tuple[float, float, float]:
     """Rᵀ (0, 0, −1): gravity's direction in the sensor frame (the quaternion's sign does not
-    matter)."""
+    matter); plain floats, once per sample (``follower.tfe.dataset.gravity_directions`` is the
+    same for a whole recording)."""
     w, x, y, z = (float(c) for c in quat_wxyz)
     n = w * w + x * x + y * y + z * z
-    return -np.array((2.0 * (x * z - w * y) / n, 2.0 * (y * z + w * x) / n, 1.0 - 2.0 * (x * x + y * y) / n))
+    return (-(2.0 * (x * z - w * y) / n), -(2.0 * (y * z + w * x) / n), -(1.0 - 2.0 * (x * x + y * y) / n))
 
 
 class PhysicsExtractor(_NothingToTare):
