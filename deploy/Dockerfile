@@ -13,6 +13,7 @@ ENV PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    NUMBA_CACHE_DIR=/var/cache/nima/numba \
     PATH=/opt/nima/bin:$PATH
 
 # Only what `pip install .` reads; the project's own venv, tests and outputs stay out
@@ -31,8 +32,12 @@ RUN python3 -m venv /opt/nima \
 
 COPY deploy/healthcheck.py /opt/nima/bin/nima-healthcheck
 COPY deploy/nima.toml /etc/nima/nima.toml
+# The identification's compiled kernels (shared/nima/kernels.py) are compiled here, once, into
+# NUMBA_CACHE_DIR, which the services' user may read and write: no container compiles at start.
 RUN chmod 0755 /opt/nima/bin/nima-healthcheck \
- && useradd --system --uid 10001 --user-group --home-dir /var/lib/nima --create-home --shell /usr/sbin/nologin nima
+ && useradd --system --uid 10001 --user-group --home-dir /var/lib/nima --create-home --shell /usr/sbin/nologin nima \
+ && /opt/nima/bin/python -c "import shared.nima.kernels" \
+ && chown -R nima:nima /var/cache/nima
 
 # The services need no privilege: they open TCP sockets above 1024 and, on the real rig,
 # serial devices the host grants with --device and the dialout group.

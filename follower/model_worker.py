@@ -124,6 +124,7 @@ class ModelWorker:
 def _serve(conn, config, stamp_ns) -> None:
     """The worker's loop: wait for a window, take every window waiting, identify once."""
     import shared  # noqa: F401  (one BLAS thread)
+    import shared.nima.kernels  # noqa: F401  (compiled, or loaded from its cache, before the first window)
     from shared.realtime import make_thread_ordinary
 
     make_thread_ordinary()

@@ -385,6 +385,12 @@ def test_image_runs_as_nima_with_its_health_probe(podman_store):
     assert where.stdout.split() == ["nima", "/opt/nima/bin/nima", "/opt/nima/bin/nima-healthcheck", "/opt/nima/bin/python3"], where
     probe = _in_image(podman_store, "--listening", "7447", entrypoint="nima-healthcheck")
     assert probe.returncode == 1 and "nothing listening" in probe.stdout, probe  # it runs, and nothing listens in a bare container
+    # The compiled kernels were compiled when the image was built: the services' user loads them
+    # from that cache and writes nothing (a compile would add its files).
+    cached = _in_image(podman_store, "-c", "cd $NUMBA_CACHE_DIR && find . -type f | sort > /tmp/before && "
+                       "python3 -c 'import shared.nima.kernels' && find . -type f | sort | diff /tmp/before - && "
+                       "grep -c kernels /tmp/before", entrypoint="sh")
+    assert cached.returncode == 0 and int(cached.stdout.split()[-1]) >= 3, cached
 
 
 @pytest.fixture

@@ -236,7 +236,7 @@ class _PackedLaw:
     knot values end to end, so that one gather serves all three."""
 
     __slots__ = ("anchor", "first", "spacing", "last_segment", "start", "values", "steps", "damping",
-                 "damping_steps", "coupling", "cross", "max_stiffness", "force_lo", "force_hi")
+                 "damping_steps", "coupling", "cross", "max_stiffness", "force_lo", "force_hi", "first_knot", "last_knot")
 
     def __init__(self, law: MemoryLaw) -> None:
         axes = law.axes
@@ -245,18 +245,20 @@ class _PackedLaw:
         self.anchor = np.asarray(law.anchor_m, dtype=float)
         self.first = np.array([a.first_knot_m for a in axes])
         self.spacing = np.array([a.spacing_m for a in axes])
-        self.last_segment = np.array([len(v) - 2 for v in values])
-        self.start = np.cumsum([0] + [len(v) for v in values[:-1]])
+        self.last_segment = np.array([len(v) - 2 for v in values], dtype=np.int64)
+        self.start = np.cumsum([0] + [len(v) for v in values[:-1]]).astype(np.int64)
         self.values = np.concatenate(values)
         self.damping = np.concatenate(damping)
         # Per knot, the step to the next one (an axis' last knot gets a step never gathered).
         self.steps = np.concatenate([np.append(v[1:] - v[:-1], 0.0) for v in values])
         self.damping_steps = np.concatenate([np.append(d[1:] - d[:-1], 0.0) for d in damping])
-        self.coupling = [np.asarray(a.coupling_n_m2, dtype=float) for a in axes]
-        self.cross = [np.asarray(a.cross_n_m, dtype=float) for a in axes]
+        self.coupling = np.array([a.coupling_n_m2 for a in axes], dtype=float)
+        self.cross = np.array([a.cross_n_m for a in axes], dtype=float)
         self.max_stiffness = np.array([a.max_stiffness_n_m for a in axes])
         self.force_lo = np.array([a.force_lo_n for a in axes])
         self.force_hi = np.array([a.force_hi_n for a in axes])
+        self.first_knot = np.array([a.first_knot_m for a in axes])
+        self.last_knot = np.array([a.last_knot_m for a in axes])
 
 
 def _packed(law: MemoryLaw) -> _PackedLaw:
@@ -267,51 +269,24 @@ def _packed(law: MemoryLaw) -> _PackedLaw:
 
 
 def law_force_batch(law: MemoryLaw, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
-    """g for many samples at once: p, ṗ (n, 3) → (n, 3), the same law as ``axis_force``.
+    """g for many samples at once: p, ṗ (n, 3) → (n, 3), the same law as ``axis_force`` and
+    the gates, row by row (so a row's force does not depend on the rows beside it), in a
+    compiled loop (``shared.nima.kernels.law_force``)."""
+    from shared.nima.kernels import law_force
 
-    Row by row the same operations whatever the batch (so a row's force does not depend on the
-    rows beside it). The arithmetic runs on (3, n) copies, one row per axis: numpy's inner loop
-    is then n long, not 3; ``shared.small.clip`` rather than ``np.clip``, whose wrapper costs
-    more than the arithmetic at these sizes."""
     p = _packed(law)
-    u_m = np.asarray(pos_m, dtype=float) - p.anchor
-    u = np.ascontiguousarray(u_m.T)
-    du = np.ascontiguousarray(np.asarray(vel_m_s, dtype=float).T)
-    x = (u - p.first[:, None]) / p.spacing[:, None]
-    k = clip(np.floor(x).astype(int), 0, p.last_segment[:, None])
-    frac = x - k
-    at = k + p.start[:, None]
-    stiffness = p.values[at] + frac * p.steps[at]
-    fb = clip(frac, 0.0, 1.0)
-    b = p.damping[at] + fb * p.damping_steps[at]
-    coupling = np.stack([u_m @ c for c in p.coupling])  # the products as numpy forms them on rows of u
-    cross = np.stack([u_m @ c for c in p.cross])
-    c = clip(coupling, -p.max_stiffness[:, None], 0.0)
-    out = clip(stiffness - b * du + c * u + cross, p.force_lo[:, None], p.force_hi[:, None])
-    normal = law.normal_axis
-    if normal >= 0:
-        gate = clip(law.normal_sign * out[normal] / law.contact_n, 0.0, 1.0)
-        for j, axis in enumerate(law.axes):
-            if j == normal:
-                continue
-            outside = np.maximum(np.maximum(axis.first_knot_m - u[j], u[j] - axis.last_knot_m), 0.0)
-            gate = gate * np.maximum(1.0 - outside / law.place_m, 0.0)
-        for j in range(N_AXES):
-            if j != normal:
-                out[j] *= gate
-    return np.ascontiguousarray(out.T)
+    pos = np.ascontiguousarray(pos_m, dtype=float).reshape(-1, N_AXES)
+    vel = np.ascontiguousarray(vel_m_s, dtype=float).reshape(-1, N_AXES)
+    if len(pos) != len(vel):
+        raise ValueError(f"law_force_batch: {len(pos)} positions and {len(vel)} velocities")
+    out = np.empty((len(pos), N_AXES))
+    law_force(pos, vel, p.anchor, p.first, p.spacing, p.last_segment, p.start, p.values, p.steps, p.damping,
+              p.damping_steps, p.coupling, p.cross, p.max_stiffness, p.force_lo, p.force_hi, law.normal_axis,
+              float(law.normal_sign), float(law.contact_n), p.first_knot, p.last_knot, float(law.place_m), out)
+    return out
 
 
 # --------------------------------------------------------------------------- identification
-
-
-def _offsets(blocks: list[tuple[int, int]]) -> list[tuple[int, int]]:
-    """Where each of ``blocks``' column ranges sits in the rows that hold only them."""
-    out, at = [], 0
-    for a, b in blocks:
-        out.append((at, at + b - a))
-        at += b - a
-    return out
 
 
 def _difference_penalty(knots: int, order: int) -> np.ndarray:
@@ -342,6 +317,14 @@ class MemoryIdentifier:
             pen[self._k : 2 * self._k, self._k : 2 * self._k] = cfg.smoothing * _difference_penalty(self._k, 2) + cfg.slope_ridge * np.eye(self._k)
         self._penalty = pen + 1e-9 * np.eye(self._width)
         self._penalty[-2 * N_AXES:, -2 * N_AXES:] += cfg.slope_ridge * np.eye(2 * N_AXES)
+        # The unknowns in the order that makes each axis' normal equations a band: a knot's
+        # value beside its damping (a sample touches two neighbouring knots of each, the
+        # smoothing couples a knot to the next two), then the coupling and cross terms, which
+        # every sample touches: an arrowhead, solved on its envelope (``kernels.envelope_solve``).
+        knots = np.arange(self._k)
+        banded = np.stack([knots, knots + self._k], axis=1).reshape(-1) if cfg.damping else knots
+        self._band_order = np.ascontiguousarray(banded, dtype=np.int64)
+        self._arrow_order = np.concatenate([banded, np.arange(self._width - 2 * N_AXES, self._width)]).astype(np.int64)
         self._anchor = np.zeros(3)
         self._onset = np.zeros(3)
         self._detector = ContactDetector(cfg.contact_on_n, cfg.contact_off_n)
@@ -390,58 +373,16 @@ class MemoryIdentifier:
             return
         # Each sample weighs exp(−age/τ) at the batch's end; what was there before decays.
         decay = math.exp(-max(self._t_last - previous, 0.0) / self.config.forgetting_s)
-        self._gram *= decay
-        self._cross *= decay
+        from shared.nima.kernels import accumulate_band
         weights = np.exp(-(self._t_last - t_s) / self.config.forgetting_s)
-        u = kin[:, 0, :] - self._anchor
-        du = kin[:, 1, :] / _VELOCITY_SCALE_M_S
-        for i in range(N_AXES):
-            rows, blocks = self._band_rows(u, du, i)
-            wr = rows * weights[:, None]
-            gram, cross = wr.T @ rows, wr.T @ force_n[:, i]
-            # Only the columns the batch touches: adding the others' zeros would change nothing.
-            placed = list(zip(blocks, _offsets(blocks)))
-            for (a0, a1), (c0, c1) in placed:
-                self._cross[i, a0:a1] += cross[c0:c1]
-                for (b0, b1), (d0, d1) in placed:
-                    self._gram[i, a0:a1, b0:b1] += gram[c0:c1, d0:d1]
+        accumulate_band(self._gram, self._cross, np.ascontiguousarray(kin[:, 0, :] - self._anchor),
+                        np.ascontiguousarray(kin[:, 1, :]), np.ascontiguousarray(force_n), weights, decay, self._u0,
+                        self.config.knot_spacing_m, self._k, self.config.damping, _VELOCITY_SCALE_M_S,
+                        _COUPLING_SCALE_M2, 1e-3)
         if self._in_contact:
             self._f_lo = np.minimum(self._f_lo, force_n.min(axis=0))
             self._f_hi = np.maximum(self._f_hi, force_n.max(axis=0))
         self._dirty = True
-
-    def _band_rows(self, u: np.ndarray, du: np.ndarray, axis: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
-        """One axis' design rows, only on the columns this batch touches, and those columns.
-
-        A row of the full design (width ``_width``) holds the hat weights of u_i on the knots,
-        (with damping) the same times −u̇_i, and u_i·u_j per axis j ≠ i in mm² (the coupling)
-        and u_j in mm (the cross terms), u_i's own left out. A sample touches only the two
-        knots around it, so a batch's rows are zero outside the knots its samples fall
-        between: returned are those knots' columns, the same knots' damping columns and the
-        six coupling and cross columns, as the column ranges ``[(start, stop), …]`` of the
-        full design, in order."""
-        cfg = self.config
-        x = np.clip((u[:, axis] - self._u0) / cfg.knot_spacing_m, 0.0, self._k - 1 - 1e-9)
-        k = np.floor(x).astype(int)
-        frac = x - k
-        lo = int(k.min())
-        n_knots = int(k.max()) + 2 - lo
-        blocks = [(lo, lo + n_knots)]
-        if cfg.damping:
-            blocks.append((self._k + lo, self._k + lo + n_knots))
-        blocks.append((self._width - 2 * N_AXES, self._width))
-        rows = np.zeros((len(u), sum(b - a for a, b in blocks)))
-        idx = np.arange(len(u))
-        rows[idx, k - lo] = 1.0 - frac
-        rows[idx, k - lo + 1] = frac
-        if cfg.damping:
-            rows[:, n_knots : 2 * n_knots] = -rows[:, :n_knots] * du[:, axis, None]
-        tail = rows.shape[1] - 2 * N_AXES
-        rows[:, tail : tail + N_AXES] = (u[:, axis, None] * u) / _COUPLING_SCALE_M2
-        rows[:, tail + N_AXES :] = u / 1e-3
-        rows[:, tail + axis] = 0.0
-        rows[:, tail + N_AXES + axis] = 0.0
-        return rows, blocks
 
     def _begin_contact(self, onset_m: np.ndarray) -> None:
         """A new contact. Within ``same_place_m`` of the last onset it is the same place
@@ -497,6 +438,8 @@ class MemoryIdentifier:
         return self._law
 
     def _solve(self) -> MemoryLaw:
+        from shared.nima.kernels import envelope_solve
+
         cfg = self.config
         axes = []
         normal = self._find_normal() if self._in_contact else self._normal
@@ -506,15 +449,13 @@ class MemoryIdentifier:
                 axes.append(MemoryAxis.zero(cfg.knot_spacing_m))
                 continue
             gram = self._gram[i] + self._penalty
-            if i == normal:
-                # The normal force is the indentation's: the terms that couple an axis to the
-                # others' motion are the lateral drag's, and on the normal axis they would only
-                # soak up whatever the hand happened to do sideways while pressing.
-                keep = slice(0, self._width - 2 * N_AXES)
-                theta = np.zeros(self._width)
-                theta[keep] = np.linalg.solve(gram[keep, keep], self._cross[i, keep])
-            else:
-                theta = np.linalg.solve(gram, self._cross[i])
+            # The normal force is the indentation's: the terms that couple an axis to the
+            # others' motion are the lateral drag's, and on the normal axis they would only
+            # soak up whatever the hand happened to do sideways while pressing.
+            order = self._band_order if i == normal else self._arrow_order
+            theta = np.zeros(self._width)
+            if not envelope_solve(gram, self._cross[i], order, theta):  # not positive definite to rounding
+                theta[order] = np.linalg.solve(gram[np.ix_(order, order)], self._cross[i, order])
             axes.append(self._project(theta, diag, self._f_lo[i], self._f_hi[i]))
         sign = 1.0 if normal is None or self._f_hi[normal] >= -self._f_lo[normal] else -1.0
         return MemoryLaw(tuple(axes), anchor_m=tuple(float(a) for a in self._anchor), in_contact=self._in_contact,  # type: ignore[arg-type]
