@@ -389,8 +389,8 @@ def test_image_runs_as_nima_with_its_health_probe(podman_store):
     # from that cache and writes nothing (a compile would add its files).
     cached = _in_image(podman_store, "-c", "cd $NUMBA_CACHE_DIR && find . -type f | sort > /tmp/before && "
                        "python3 -c 'import shared.nima.kernels' && find . -type f | sort | diff /tmp/before - && "
-                       "grep -c kernels /tmp/before", entrypoint="sh")
-    assert cached.returncode == 0 and int(cached.stdout.split()[-1]) >= 3, cached
+                       "grep -c '[.]nbi$' /tmp/before", entrypoint="sh")
+    assert cached.returncode == 0 and int(cached.stdout.split()[-1]) >= 8, cached  # one index per kernel
 
 
 @pytest.fixture

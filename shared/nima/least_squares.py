@@ -44,14 +44,13 @@ class SufficientStats:
 
     @staticmethod
     def batch_terms(phi: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Summed contribution of samples phi (m, 3, 15), f (m, 3)."""
-        phi = np.asarray(phi, dtype=float)
-        f = np.asarray(f, dtype=float)
-        if len(phi) == 1:
-            p, g = phi[0], f[0]
-            return p[:, :, None] * p[:, None, :], p * g[:, None], g * g
-        gram = np.matmul(np.swapaxes(phi, 0, 1).swapaxes(1, 2), np.swapaxes(phi, 0, 1))  # (3, 15, 15)
-        return gram, np.einsum("mai,ma->ai", phi, f), np.einsum("ma,ma->a", f, f)
+        """Summed contribution of samples phi (m, 3, 15), f (m, 3) (compiled:
+        ``shared.nima.kernels.window.batch_terms``)."""
+        from shared.nima.kernels.window import batch_terms
+
+        gram, cross, ff = np.empty((N_AXES, N_FEATURES, N_FEATURES)), np.empty((N_AXES, N_FEATURES)), np.empty(N_AXES)
+        batch_terms(np.ascontiguousarray(phi, dtype=float), np.ascontiguousarray(f, dtype=float), gram, cross, ff)
+        return gram, cross, ff
 
     def add(self, terms: tuple[np.ndarray, np.ndarray, np.ndarray], count: int = 1) -> None:
         self.gram += terms[0]
@@ -92,10 +91,6 @@ class SufficientStats:
         return out
 
 
-_ORDER_MASK = np.arange(N_FEATURES)[None, :] < N_QUANTITIES * np.arange(1, MAX_ORDER + 1)[:, None]
-"""(5 orders, 15): which features the order-N model uses (the leading 3N)."""
-
-
 def solve_all_orders(stats: SufficientStats, config: IdentifyConfig, ridge: np.ndarray | float = 0.0) -> np.ndarray:
     """Least-squares m for every axis and order at once: (…, 3 axes, 5 orders, 15), zero-padded.
 
@@ -104,53 +99,27 @@ def solve_all_orders(stats: SufficientStats, config: IdentifyConfig, ridge: np.n
     factor of the order-N problem, so one factorisation serves all five orders. Iterative
     refinement against the unshifted equations then removes most of the shift's bias
     wherever the problem is determined (iterated Tikhonov), and leaves directions the window
-    did not excite near zero. Always finite; exactly zero without excitation.
+    did not excite near zero. Always finite; exactly zero without excitation. Compiled
+    (``shared.nima.kernels.window.solve_orders``).
 
     ``ridge`` (per axis, broadcastable to the leading dimensions and the axis) adds λ·I to the
     equilibrated normal equations: ridge regression on unit-norm features.
 
-    ``stats`` may be stacked (``SufficientStats.stack``): leading dimensions are solved together.
+    ``stats`` may be stacked (``SufficientStats.stack``): leading dimensions are solved together,
+    with one shift for all.
     """
-    n = np.maximum(np.asarray(stats.n, dtype=float), 1.0)
-    n = n.reshape(n.shape + (1, 1))  # per batch entry, broadcast over axes and quantities
-    diag = np.einsum("...ii->...i", stats.gram)
-    # RMS of each base quantity (power 1) decides whether it was excited at all.
-    rms = np.sqrt(np.maximum(diag[..., :N_QUANTITIES], 0.0) / n)
-    excited = np.concatenate([rms >= config.motion_floor] * MAX_ORDER, axis=-1) & (diag > 0)
-    d = np.where(excited, 1.0 / np.sqrt(np.where(excited, diag, 1.0)), 0.0)
-    eye = np.eye(N_FEATURES)
-    lam = np.asarray(ridge, dtype=float)[..., None, None]
-    a_eq = stats.gram * d[..., :, None] * d[..., None, :] + lam * np.where(excited, 1.0, 0.0)[..., None] * eye
-    mask = _ORDER_MASK.T  # (15, 5 orders): systems are solved as columns, one per order
-    rhs = (stats.cross * d)[..., :, None] * mask
-    # Features left out get an identity row: decoupled, right-hand side zero, solution zero.
-    a = a_eq + np.where(excited, 0.0, 1.0)[..., None] * eye
-    linv = _shifted_cholesky_inverse(a, config.jitter)
-    linv_t = np.swapaxes(linv, -1, -2)
+    from shared.nima.kernels.window import solve_orders
 
-    def approx_solve(r: np.ndarray) -> np.ndarray:
-        # L⁻¹ is lower triangular: its leading block is the inverse of the leading block of L.
-        return (linv_t @ ((linv @ r) * mask)) * mask
-
-    y = approx_solve(rhs)  # (…, 3 axes, 15, 5 orders)
-    for _ in range(config.refinements):
-        residual = (rhs - a_eq @ y) * mask
-        y = y + approx_solve(residual)
-    params = np.swapaxes(y, -1, -2) * d[..., None, :]
-    return np.where(np.isfinite(params), params, 0.0)
-
-
-def _shifted_cholesky_inverse(a: np.ndarray, jitter: float) -> np.ndarray:
-    """L⁻¹ with L Lᵀ = a + δI per axis; δ grows from ``jitter`` until a factor exists."""
-    eye = np.eye(a.shape[-1])
-    shift = jitter
-    while True:
-        try:
-            return np.linalg.inv(np.linalg.cholesky(a + shift * eye))
-        except np.linalg.LinAlgError:
-            if shift >= 1.0:
-                return np.zeros_like(a)
-            shift *= 1e3
+    gram = np.asarray(stats.gram, dtype=float)
+    lead = gram.shape[:-3]
+    gram = np.ascontiguousarray(gram.reshape((-1, N_AXES, N_FEATURES, N_FEATURES)))
+    cross = np.ascontiguousarray(np.asarray(stats.cross, dtype=float).reshape((-1, N_AXES, N_FEATURES)))
+    n = np.broadcast_to(np.asarray(stats.n, dtype=float), lead).reshape(-1).copy()
+    lam = np.broadcast_to(np.asarray(ridge, dtype=float), lead + (N_AXES,)).reshape((-1, N_AXES)).copy()
+    params = np.empty((len(gram), N_AXES, MAX_ORDER, N_FEATURES))
+    solve_orders(gram, cross, n, lam, float(config.motion_floor), float(config.jitter), int(config.refinements),
+                 N_QUANTITIES, params)
+    return params.reshape(lead + (N_AXES, MAX_ORDER, N_FEATURES))
 
 
 def residual_sse(stats: SufficientStats, params: np.ndarray) -> np.ndarray:
@@ -170,13 +139,15 @@ def polynomial_ranges(params: np.ndarray, lo: np.ndarray, hi: np.ndarray, points
     params (3 axes, 5 orders, 15) zero-padded; lo, hi (3 axes, 3 quantities) in scaled units.
     The model is a sum of one univariate polynomial per quantity, so its range over the box lies
     within the sum of the per-quantity ranges, each sampled on a grid including the ends.
-    Returns (low, high), each (3 axes, 5 orders).
+    Returns (low, high), each (3 axes, 5 orders). Compiled
+    (``shared.nima.kernels.window.polynomial_bounds``).
     """
+    from shared.nima.kernels.window import polynomial_bounds
+
     grid = _GRIDS.get(points)
     if grid is None:
         grid = _GRIDS.setdefault(points, np.linspace(0.0, 1.0, points))
-    s = lo[:, :, None] + grid[None, None, :] * (hi - lo)[:, :, None]  # (axes, q, g)
-    powers = np.cumprod(np.broadcast_to(s[..., None], s.shape + (MAX_ORDER,)), axis=-1)  # (axes, q, g, k)
-    coeffs = params.reshape(N_AXES, MAX_ORDER, MAX_ORDER, N_QUANTITIES)  # (axes, o, k, q)
-    values = np.einsum("aokq,aqgk->aoqg", coeffs, powers)
-    return values.min(axis=-1).sum(axis=-1), values.max(axis=-1).sum(axis=-1)
+    low, high = np.empty((N_AXES, MAX_ORDER)), np.empty((N_AXES, MAX_ORDER))
+    polynomial_bounds(np.ascontiguousarray(params, dtype=float), np.ascontiguousarray(lo, dtype=float),
+                      np.ascontiguousarray(hi, dtype=float), grid, N_QUANTITIES, low, high)
+    return low, high

@@ -271,8 +271,8 @@ def _packed(law: MemoryLaw) -> _PackedLaw:
 def law_force_batch(law: MemoryLaw, pos_m: np.ndarray, vel_m_s: np.ndarray) -> np.ndarray:
     """g for many samples at once: p, ṗ (n, 3) → (n, 3), the same law as ``axis_force`` and
     the gates, row by row (so a row's force does not depend on the rows beside it), in a
-    compiled loop (``shared.nima.kernels.law_force``)."""
-    from shared.nima.kernels import law_force
+    compiled loop (``shared.nima.kernels.memory.law_force``)."""
+    from shared.nima.kernels.memory import law_force
 
     p = _packed(law)
     pos = np.ascontiguousarray(pos_m, dtype=float).reshape(-1, N_AXES)
@@ -320,7 +320,7 @@ class MemoryIdentifier:
         # The unknowns in the order that makes each axis' normal equations a band: a knot's
         # value beside its damping (a sample touches two neighbouring knots of each, the
         # smoothing couples a knot to the next two), then the coupling and cross terms, which
-        # every sample touches: an arrowhead, solved on its envelope (``kernels.envelope_solve``).
+        # every sample touches: an arrowhead, solved on its envelope (``shared.nima.kernels.memory.envelope_solve``).
         knots = np.arange(self._k)
         banded = np.stack([knots, knots + self._k], axis=1).reshape(-1) if cfg.damping else knots
         self._band_order = np.ascontiguousarray(banded, dtype=np.int64)
@@ -373,7 +373,7 @@ class MemoryIdentifier:
             return
         # Each sample weighs exp(−age/τ) at the batch's end; what was there before decays.
         decay = math.exp(-max(self._t_last - previous, 0.0) / self.config.forgetting_s)
-        from shared.nima.kernels import accumulate_band
+        from shared.nima.kernels.memory import accumulate_band
         weights = np.exp(-(self._t_last - t_s) / self.config.forgetting_s)
         accumulate_band(self._gram, self._cross, np.ascontiguousarray(kin[:, 0, :] - self._anchor),
                         np.ascontiguousarray(kin[:, 1, :]), np.ascontiguousarray(force_n), weights, decay, self._u0,
@@ -438,7 +438,7 @@ class MemoryIdentifier:
         return self._law
 
     def _solve(self) -> MemoryLaw:
-        from shared.nima.kernels import envelope_solve
+        from shared.nima.kernels.memory import envelope_solve
 
         cfg = self.config
         axes = []

@@ -21,9 +21,9 @@ from enum import Enum
 
 import numpy as np
 
-from shared.motion import MotionDefinition, anchored_basis
+from shared.motion import MotionDefinition
 from shared.nima.contact import ContactDetector
-from shared.nima.features import DEFAULT_FEATURE_SCALE, MAX_ORDER, N_AXES, N_FEATURES, N_QUANTITIES, PARAM_LIMIT, augmented_state
+from shared.nima.features import DEFAULT_FEATURE_SCALE, MAX_ORDER, N_AXES, N_FEATURES, N_QUANTITIES, PARAM_LIMIT
 from shared.nima.memory import MemoryConfig
 from shared.nima.least_squares import SufficientStats, polynomial_ranges, residual_sse, solve_all_orders
 from shared.nima.model import AxisModel, ImpedanceModel
@@ -205,14 +205,14 @@ class Identifier:
     # -- updates
 
     def _features(self, motion: np.ndarray) -> np.ndarray:
-        """(…, 3 q, 3 axes) motion → (…, 3 axes, 15) scaled features."""
-        basis = self._basis(motion) / self._scale[:, None]
-        return augmented_state(np.swapaxes(basis, -1, -2), MAX_ORDER)
+        """(n, 3 q, 3 axes) motion → (n, 3 axes, 15) scaled features (``augmented_state`` of the
+        basis, compiled: ``shared.nima.kernels.window.features``)."""
+        from shared.nima.kernels.window import features
 
-    def _basis(self, motion: np.ndarray) -> np.ndarray:
-        if self.motion_def is MotionDefinition.CONTACT_ONSET:
-            return anchored_basis(motion, self._reference)
-        return motion
+        reference = self._reference if self.motion_def is MotionDefinition.CONTACT_ONSET else np.zeros(N_AXES)
+        phi = np.empty((len(motion), N_AXES, N_FEATURES))
+        features(np.ascontiguousarray(motion, dtype=float), np.ascontiguousarray(reference, dtype=float), self._scale, phi)
+        return phi
 
     def add(self, t_s: float, motion: np.ndarray, force_n: np.ndarray) -> None:
         """Add the newest sample: motion (3 quantities, 3 axes), force (3,)."""
@@ -305,21 +305,7 @@ class Identifier:
     def support(self, offset_n: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Per axis: basis lo/hi (3 axes, 3 quantities) SI, always containing 0; force lo/hi
         (of the force less ``offset_n``, one row per window sample, when given)."""
-        if not self._ring.count:
-            z = np.zeros((N_AXES, N_QUANTITIES))
-            return z, z.copy(), np.zeros(N_AXES), np.zeros(N_AXES)
-        _, motion, forces, _ = self._ring.window()
-        # Reduced along contiguous rows: over the samples of a (n, 9) block, numpy's reduction
-        # runs an inner loop 9 long, n times, three times slower than over a transposed copy.
-        columns = np.ascontiguousarray(motion.reshape(len(motion), -1).T)
-        lo = columns.min(axis=1).reshape(N_QUANTITIES, N_AXES)
-        hi = columns.max(axis=1).reshape(N_QUANTITIES, N_AXES)
-        if self.motion_def is MotionDefinition.CONTACT_ONSET:  # u = p - anchor: shift the box
-            lo[0] -= self._reference
-            hi[0] -= self._reference
-        forces = np.ascontiguousarray((forces if offset_n is None else forces - offset_n).T)
-        f_lo, f_hi = forces.min(axis=1), forces.max(axis=1)
-        return np.minimum(lo, 0.0).T, np.maximum(hi, 0.0).T, np.minimum(f_lo, 0.0), np.maximum(f_hi, 0.0)
+        return self._window_pass(offset_n)[2:]
 
     def window_motion(self) -> np.ndarray:
         """(n, 3 quantities, 3 axes) motion of the window's samples, oldest first (a view)."""
@@ -331,24 +317,41 @@ class Identifier:
         of ``window_motion`` is the same sample as long as its index is."""
         return self._samples_added - self._ring.count
 
-    def _with_offset(self, offset_n: np.ndarray | None) -> tuple[SufficientStats, SufficientStats]:
-        """The window's and the holdout's statistics of f − offset instead of f.
+    def _window_pass(self, offset_n: np.ndarray | None) -> tuple[SufficientStats, SufficientStats, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The window's and the holdout's statistics of f − offset instead of f, and the support
+        (``support``), in one pass over the stored rows (``kernels.window.window_pass``).
 
         Σφφᵀ does not depend on the force; Σφf and Σf² are corrected from the stored rows, so
         the residual of a layer that changes with every identification is fitted exactly.
         """
-        if offset_n is None:
-            return self._stats, self._hold_stats
-        _, _, force, phi = self._ring.window()
+        from shared.nima.kernels.window import window_pass
+
+        if not self._ring.count:
+            z = np.zeros((N_AXES, N_QUANTITIES))
+            return self._stats, self._hold_stats, z, z.copy(), np.zeros(N_AXES), np.zeros(N_AXES)
+        _, motion, force, phi = self._ring.window()
+        offset = np.zeros_like(force) if offset_n is None else np.ascontiguousarray(offset_n, dtype=float)
+        if offset.shape != force.shape:
+            raise ValueError(f"offset_n: one row per window sample ({force.shape}), got {offset.shape}")
         out = []
-        for stats, first in ((self._stats, 0), (self._hold_stats, self._holdout_first)):
-            o, f, p = offset_n[first:], force[first:], phi[first:]
+        for stats in (self._stats, self._hold_stats):
             adjusted = SufficientStats()
             adjusted.gram, adjusted.n = stats.gram, stats.n
-            adjusted.cross = stats.cross - np.einsum("mai,ma->ai", p, o)
-            adjusted.ff = np.maximum(stats.ff - np.einsum("ma,ma->a", 2.0 * f - o, o), 0.0)
+            adjusted.cross, adjusted.ff = stats.cross.copy(), stats.ff.copy()
             out.append(adjusted)
-        return out[0], out[1]
+        lo, hi = np.empty((N_QUANTITIES, N_AXES)), np.empty((N_QUANTITIES, N_AXES))
+        f_lo, f_hi = np.empty(N_AXES), np.empty(N_AXES)
+        reference = self._reference if self.motion_def is MotionDefinition.CONTACT_ONSET else np.zeros(N_AXES)  # u = p - anchor
+        window_pass(np.ascontiguousarray(motion), np.ascontiguousarray(force), offset, np.ascontiguousarray(phi),
+                    self._holdout_first, np.ascontiguousarray(reference, dtype=float), lo, hi, f_lo, f_hi,
+                    out[0].cross, out[0].ff, out[1].cross, out[1].ff)
+        if offset_n is None:  # the statistics as they are: f − 0 is f, but Σ(2f − 0)·0 is no rounding
+            out = [self._stats, self._hold_stats]
+        else:
+            for adjusted in out:
+                np.maximum(adjusted.ff, 0.0, out=adjusted.ff)
+        return (out[0], out[1], np.minimum(lo, 0.0).T, np.maximum(hi, 0.0).T,
+                np.minimum(f_lo, 0.0), np.maximum(f_hi, 0.0))
 
     def identify(self, offset_n: np.ndarray | None = None) -> tuple[ImpedanceModel, dict]:
         """The model of the current window and the per-order scores behind its choice.
@@ -360,7 +363,7 @@ class Identifier:
         (inf where not eligible), "rmse_n": (3, 5) window fit RMSE}.
         """
         cfg = self.config
-        stats, hold_stats = self._with_offset(offset_n)
+        stats, hold_stats, lo, hi, f_lo, f_hi = self._window_pass(offset_n)
         n = stats.n
         ridge = self._ridge
         if cfg.selection is Selection.HOLDOUT:
@@ -380,7 +383,6 @@ class Identifier:
         if cfg.selection is Selection.BIC:
             k = N_QUANTITIES * np.arange(1, MAX_ORDER + 1)
             scores = max(n, 1) * np.log(sse_full / max(n, 1) + 1e-300) + k[None, :] * math.log(max(n, 2))
-        lo, hi, f_lo, f_hi = self.support(offset_n)
         r_lo, r_hi = polynomial_ranges(full, lo / self._scale, hi / self._scale)
         margin = (f_hi - f_lo + 0.5)[:, None]
         eligible = (r_lo >= f_lo[:, None] - margin) & (r_hi <= f_hi[:, None] + margin)
