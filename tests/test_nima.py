@@ -492,5 +492,5 @@ def test_the_batch_window_force_is_the_one_the_leader_renders() -> None:
         model = ImpedanceModel(axes=axes)
         bases = rng.normal(0, 0.01, (100, 3, 3))
         batch = window_force_batch(model, bases)
-        assert np.allclose(batch, [evaluate_layers(model, b)[0] for b in bases], atol=1e-12)
+        assert np.array_equal(batch, [evaluate_layers(model, b)[0] for b in bases])  # the same arithmetic
         assert np.any(batch == [a.force_hi_n for a in axes]) or np.any(batch == [a.force_lo_n for a in axes])

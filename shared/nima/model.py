@@ -14,8 +14,7 @@ import numpy as np
 
 from shared.motion import MotionDefinition, anchored_basis
 from shared.nima.memory import MemoryLaw, axis_force, coupling_stiffness, cross_force, lateral_gate, place_gate
-from shared.nima.features import DEFAULT_FEATURE_SCALE, N_AXES, N_QUANTITIES, augmented_state
-from shared.small import clip
+from shared.nima.features import DEFAULT_FEATURE_SCALE, MAX_ORDER, N_AXES, N_QUANTITIES
 
 @dataclass(frozen=True)
 class AxisModel:
@@ -85,6 +84,20 @@ class ImpedanceModel:
             reference_list=[float(x) for x in self.reference_pos_m],
         )
 
+    @cached_property
+    def batch_arrays(self) -> tuple[np.ndarray, ...]:
+        """``packed`` as arrays for ``window_force_batch``'s kernel: the Horner coefficients
+        (axes, quantities, MAX_ORDER), highest power first and led by zeros, the support's lo and
+        hi (axes, quantities), 1 / the feature scale and the force range (axes,)."""
+        p = self.packed
+        horner = np.zeros((N_AXES, N_QUANTITIES, MAX_ORDER))
+        for i, axis in enumerate(p.horner):
+            for j, coefficients in enumerate(axis):
+                if coefficients:
+                    horner[i, j, MAX_ORDER - len(coefficients):] = coefficients
+        return (horner, np.array(p.lo_list), np.array(p.hi_list), np.array(p.inv_scale_list),
+                np.array(p.force_lo_list), np.array(p.force_hi_list))
+
     @staticmethod
     def zero(**kwargs) -> "ImpedanceModel":
         return ImpedanceModel(axes=(AxisModel.zero(), AxisModel.zero(), AxisModel.zero()), **kwargs)
@@ -103,15 +116,14 @@ def evaluate(model: ImpedanceModel, basis: np.ndarray) -> np.ndarray:
 
 
 def window_force_batch(model: ImpedanceModel, bases: np.ndarray) -> np.ndarray:
-    """The window's force for many bases at once: (n, 3 quantities, 3 axes) → (n, 3), the same
-    polynomial as ``evaluate_layers``' window part."""
-    bases = np.asarray(bases, dtype=float)
-    scale = np.asarray(model.feature_scale, dtype=float)
+    """The window's force for many bases at once: (n, 3 quantities, 3 axes) → (n, 3), the
+    leader's own arithmetic (``evaluate_layers``' window part, bit for bit), compiled
+    (``shared.nima.kernels.window.window_force``)."""
+    from shared.nima.kernels.window import window_force
+
+    bases = np.ascontiguousarray(bases, dtype=float).reshape(-1, N_QUANTITIES, N_AXES)
     out = np.empty((len(bases), N_AXES))
-    for i, axis in enumerate(model.axes):
-        x = clip(bases[:, :, i], axis.support_lo, axis.support_hi) / scale
-        f = augmented_state(x, axis.order) @ np.asarray(axis.params, dtype=float)
-        out[:, i] = clip(f, axis.force_lo_n, axis.force_hi_n)
+    window_force(bases, *model.batch_arrays, out)
     return out
 
 

@@ -243,3 +243,23 @@ def features(motion, reference, scale, phi):
                 for k in range(1, orders):
                     power = power * x
                     phi[m, ax, k * n_q + q] = power
+
+
+@kernel(f"void({_A3}, {_A3}, {_A2}, {_A2}, {_A1}, {_A1}, {_A1}, {_A2})")
+def window_force(bases, horner, lo, hi, inv_scale, force_lo, force_hi, out):
+    """out (n, axes) ← the window's polynomial at each basis (n, quantities, axes): each
+    quantity clamped into the support and scaled, Horner's rule on ``horner`` (axes,
+    quantities, powers; highest first), the sum clamped into the force range. The arithmetic
+    of ``model._window_force``, which the leader renders with."""
+    n, n_q, n_axes = bases.shape[0], bases.shape[1], bases.shape[2]
+    powers = horner.shape[2]
+    for m in range(n):
+        for i in range(n_axes):
+            total = 0.0
+            for j in range(n_q):
+                x = min(max(bases[m, j, i], lo[i, j]), hi[i, j]) * inv_scale[j]
+                acc = 0.0
+                for k in range(powers):
+                    acc = (acc + horner[i, j, k]) * x
+                total += acc
+            out[m, i] = min(max(total, force_lo[i]), force_hi[i])
