@@ -4,8 +4,11 @@
 
 Drives the simulated arm into the tissue and back (commands as the leader would send them) and
 times ``FollowerPipeline.step`` alone — tip-force extraction, the sample's motion basis, and
-every 20th sample the identification and encoding of a model — with the nominal compensation
-and, given a model, the TFE network. Printed, never asserted.
+every 20th sample the identification, change rule and encoding of a model, within the sample
+as in the lab — with the simulated rig's default extractor (the shipped temporal TFE with the
+offset's zeroing, as the follower builds it), beside the nominal compensation in the same run
+(the ratio is the extractor's cost) and, given a model, that file's network. Printed, never
+asserted.
 """
 
 from __future__ import annotations
@@ -16,8 +19,10 @@ import time
 import numpy as np
 
 from follower.pipeline import FollowerPipeline, follower_config_for
+from follower.service import FollowerServiceConfig, make_extractor
 from follower.tip_force import NominalCompensation
 from follower.world import SurgicalWorld, WorldConfig
+from follower.zeroing import ZeroingConfig, with_zeroing
 from shared import protocol
 
 BUDGET_US = 500.0
@@ -54,7 +59,9 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=6.0)
     args = parser.parse_args()
     cfg = WorldConfig()
-    run("nominal", NominalCompensation(cfg.tool_mass_kg, cfg.trocar), args.seconds)
+    default = run("default", with_zeroing(make_extractor(FollowerServiceConfig()), ZeroingConfig(), 1.0 / cfg.rate_hz), args.seconds)
+    nominal = run("nominal", NominalCompensation(cfg.tool_mass_kg, cfg.trocar), args.seconds)
+    print(f"default / nominal: mean {default.mean() / nominal.mean():.2f} x, median {np.median(default) / np.median(nominal):.2f} x")
     if args.tfe:
         from follower.tfe.extractor import load_extractor
 

@@ -11,7 +11,10 @@
    Measured per sample (identification at the sensor's rate) and per 10 ms burst of 20
    samples (a model at 100 Hz, as the follower publishes).
 2. One 100 Hz model of each ``IdentifyConfig.model`` (20 new samples, then the model), the
-   long-memory layers against the window alone, interleaved: the ratio is the layer's cost.
+   long-memory layers against the window alone, interleaved: the ratio is the layer's cost;
+   beside it the change rule and the message's encoding, which the follower's identification
+   process runs for every window too. Then what the compiled kernels cost a process that
+   imports them: compiling into an empty cache, and loading from it.
 3. One rendering tick of the leader (motion basis, model evaluation, gate, fade, limits),
    against the 1 ms period of a 1 kHz haptic loop, for the window alone and with the law.
 
@@ -22,12 +25,18 @@ from __future__ import annotations
 
 import shared  # noqa: F401  (one BLAS thread, as in the services)
 import argparse
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
 from follower.world import synthesize
+from shared import protocol
 from shared.motion import increment_basis, kinematics
 from shared.nima import MAX_ORDER, N_QUANTITIES, ForceRenderer, IdentifyConfig, Identifier, ModelKind, Selection, augmented_state, leader_basis, perceptibly_different
 from shared.nima.layers import ContactModelIdentifier
@@ -111,6 +120,7 @@ def bench_layers(updates: int) -> None:
         idf.add_batch(rec.t_s[:start], kin[:start], rec.force_n[:start])
     times: dict[str, list[float]] = {k: [] for k in kinds}
     change: dict[str, list[float]] = {k: [] for k in kinds}
+    encode: dict[str, list[float]] = {k: [] for k in kinds}
     last: dict[str, object] = {k: None for k in kinds}
     for u in range(updates):
         sl = slice(start + 20 * u, start + 20 * (u + 1))
@@ -120,15 +130,40 @@ def bench_layers(updates: int) -> None:
             model, _ = idf.identify()
             t1 = time.perf_counter()
             perceptibly_different(model, last[k] or model)  # publish="change": is it worth sending?
+            t2 = time.perf_counter()
+            protocol.encode(protocol.impedance_msg(model, seq=u, stamp_ns=u + 1, window_end_ns=u))  # the message, in full
             times[k].append(t1 - t0)
-            change[k].append(time.perf_counter() - t1)
+            change[k].append(t2 - t1)
+            encode[k].append(time.perf_counter() - t2)
             last[k] = model
     base = statistics.median(times["nima"])
     print(f"one 100 Hz model (20 new samples, then identify), {updates} updates in contact:")
     for k in kinds:
         med = statistics.median(times[k])
+        whole = statistics.median([a + b + c for a, b, c in zip(times[k], change[k], encode[k])])
         print(f"  {k:12s} median {1e6 * med:9.1f} us   ratio to nima {med / base:5.1f} x   "
-              f"change rule (publish=change) {1e6 * statistics.median(change[k]):7.1f} us")
+              f"change rule (publish=change) {1e6 * statistics.median(change[k]):7.1f} us   "
+              f"encoding {1e6 * statistics.median(encode[k]):6.1f} us   all three {1e6 * whole:7.1f} us")
+
+
+def bench_kernel_loading() -> None:
+    """The compiled kernels' cost to a process that imports them: compiling them into an
+    empty cache, then loading them from it, each in a fresh process (numba's import included,
+    beside a process that imports numpy alone)."""
+    code = "import time; t = time.perf_counter(); import {module}; print(time.perf_counter() - t)"
+
+    def seconds(module: str, env: dict) -> float:
+        done = subprocess.run([sys.executable, "-c", code.format(module=module)], env=env, capture_output=True,
+                              text=True, check=True, cwd=Path(__file__).resolve().parents[1])
+        return float(done.stdout.split()[-1])
+
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        compiling = seconds("shared.nima.kernels", env)
+        loading = statistics.median(seconds("shared.nima.kernels", env) for _ in range(3))
+        numpy_alone = statistics.median(seconds("numpy", env) for _ in range(3))
+    print(f"compiled kernels (shared.nima.kernels), imported in a fresh process: compiling {compiling:.2f} s, "
+          f"from the cache {loading:.2f} s (numpy alone {numpy_alone:.2f} s)")
 
 
 def render_tick_samples(ticks: int, kind: str = "nima") -> tuple[tuple[int, int, int], list[float]]:
@@ -174,6 +209,7 @@ def main(argv: list[str] | None = None) -> None:
     bench_identification(args.updates, burst=20)  # 10 ms of 2 kHz samples per 100 Hz model
     bench_identification(args.updates, burst=20, window_s=1.0)  # the refit grows with the window
     bench_layers(max(args.updates // 4, 50))
+    bench_kernel_loading()
     bench_render(args.ticks)
     bench_render(args.ticks, "nima+memory")
 
