@@ -40,6 +40,8 @@ class ModelStream:
     def __init__(self, config, stamp_ns: Callable[[float], int] = pipeline_clock_ns) -> None:
         """``config``: the follower's (``follower.pipeline.FollowerConfig``): what is identified,
         how often, and the change rule's thresholds."""
+        import shared.nima.kernels  # noqa: F401  (compiled or loaded now, not at the first window of a loop)
+
         self.config = config
         self._stamp_ns = stamp_ns
         self.identifier = ContactModelIdentifier(config.identify, config.motion.definition, config.motion.increment_s)

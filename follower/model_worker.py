@@ -124,11 +124,10 @@ class ModelWorker:
 def _serve(conn, config, stamp_ns) -> None:
     """The worker's loop: wait for a window, take every window waiting, identify once."""
     import shared  # noqa: F401  (one BLAS thread)
-    import shared.nima.kernels  # noqa: F401  (compiled, or loaded from its cache, before the first window)
     from shared.realtime import make_thread_ordinary
 
     make_thread_ordinary()
-    stream = ModelStream(config, stamp_ns)
+    stream = ModelStream(config, stamp_ns)  # its compiled kernels loaded (or compiled) before "ready"
     conn.send_bytes(pickle.dumps(("ready", None)))
     while True:
         try:

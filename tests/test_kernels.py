@@ -345,3 +345,19 @@ def test_the_window_pass_is_the_support_and_the_offset_statistics(windows) -> No
             assert adjusted.gram is stats.gram and adjusted.n == stats.n
         unchanged = ident._window_pass(None)
         assert unchanged[0] is ident.stats and unchanged[1] is ident.holdout_stats
+
+
+def test_the_kernels_are_ready_before_a_follower_identifies_its_first_window() -> None:
+    """Building the follower's model stream (in the loop's process for the lab, in the
+    identification process for the service) loads the compiled kernels: no window, and so no
+    tick, waits for a compilation."""
+    code = ("import sys; from follower.pipeline import FollowerPipeline, follower_config_for; "
+            "from follower.tip_force import NominalCompensation; from follower.world import WorldConfig; "
+            "assert 'shared.nima.kernels' not in sys.modules; "
+            "FollowerPipeline(follower_config_for('nima'), NominalCompensation(0.8, WorldConfig().trocar)); "
+            "assert 'shared.nima.kernels.window' in sys.modules and 'shared.nima.kernels.memory' in sys.modules; "
+            "import shared.nima.kernels.window as w, shared.nima.kernels.memory as m; "
+            "print(all(len(k.signatures) == 1 for k in (w.solve_orders, w.window_pass, m.accumulate_band, m.law_force)))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["True"]
