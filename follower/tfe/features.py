@@ -45,6 +45,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from follower.tfe.kernels import push_sample
+
 SAMPLE_WIDTH = 12
 """Force (3), velocity (3), gravity's direction (3), position (3)."""
 FEATURE_LAYOUT = "sample12+window-means+plays/1"
@@ -114,9 +116,9 @@ class HistorySpec:
 class TemporalFeatures:
     """One feature vector per sensor sample (see the module docstring); not thread-safe.
 
-    Per sample the small vectors (rotation, velocity, displacement, plays) are plain floats, and
-    the history is one gather and one product: numpy's cost is per call, and a sample has a few
-    dozen numbers."""
+    Per sample the small vectors (rotation, velocity, displacement, plays) and the gather of the
+    history's taps are one compiled call (``follower.tfe.kernels``) and the history one product:
+    numpy's cost is per call, and a sample has a few dozen numbers."""
 
     def __init__(self, spec: HistorySpec, out: np.ndarray | None = None) -> None:
         """``out``: the buffer (spec.width,) the vectors are written into (a network's input,
@@ -142,14 +144,14 @@ class TemporalFeatures:
                     m[6 * w + c, 6 * (k + 1) + c] = -1.0
         self._history_matrix = m
         self._taps = np.zeros(m.shape[1])
-        self._taps_sums = self._taps[: 6 * (k + 1)]
         self._plays_at = SAMPLE_WIDTH + 6 * k
         if out is not None and (out.shape != (spec.width,) or out.dtype != np.float64 or not out.flags.c_contiguous):
             raise ValueError(f"features: the output buffer must be {spec.width} contiguous float64, got {out.shape} {out.dtype}")
         self._out = np.zeros(spec.width) if out is None else out
         self._history_out = self._out[SAMPLE_WIDTH:self._plays_at]
-        self._widths = list(spec.play_widths_m)
-        self._r = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+        self._widths = np.array(spec.play_widths_m, dtype=float)
+        self._tap_index = np.ascontiguousarray(self._tap_index, dtype=np.int64)
+        self._rot = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
         """World ← sensor at the newest sample, row by row."""
         self.reset()
 
@@ -158,84 +160,43 @@ class TemporalFeatures:
         self._ring = np.zeros((self._depth, 6))
         """Running sums of force (3) and velocity (3), sensor frame, up to and with each sample:
         a window's mean is the difference of two rows over its length."""
-        self._ring_flat = self._ring.reshape(-1)
-        self._head = -1
-        self._last_pos = (0.0, 0.0, 0.0)
-        self._plays = [[0.0, 0.0, 0.0] for _ in self._widths]
+        self._head = np.array([-1], dtype=np.int64)
+        self._last_pos = np.zeros(3)
+        self._plays = np.zeros((len(self._widths), 3))
         """Per width, the play's state along sensor x, y, z [m]."""
 
     @property
-    def rotation_rows(self) -> tuple[float, ...]:
+    def rotation_rows(self) -> list[float]:
         """World ← sensor at the newest sample, row by row (9 floats)."""
-        return self._r
+        return self._rot.tolist()
 
     @property
     def rotation(self) -> np.ndarray:
         """World ← sensor at the newest sample (a new array)."""
-        return np.array(self._r).reshape(3, 3)
+        return self._rot.reshape(3, 3).copy()
 
     def push(self, raw_n, quat_wxyz, tip_vel_m_s, tip_pos_m) -> np.ndarray:
-        """This sample's feature vector (a buffer the next call overwrites)."""
-        w, x, y, z = quat_wxyz.tolist() if isinstance(quat_wxyz, np.ndarray) else (float(c) for c in quat_wxyz)
-        norm = math.sqrt(w * w + x * x + y * y + z * z)
-        w, x, y, z = w / norm, x / norm, y / norm, z / norm
-        # the rotation matrix of the quaternion (whose sign does not matter here)
-        r00, r01, r02 = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)
-        r10, r11, r12 = 2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)
-        r20, r21, r22 = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
-        self._r = (r00, r01, r02, r10, r11, r12, r20, r21, r22)
-        f0, f1, f2 = raw_n.tolist() if isinstance(raw_n, np.ndarray) else (float(c) for c in raw_n)
-        v0, v1, v2 = tip_vel_m_s.tolist() if isinstance(tip_vel_m_s, np.ndarray) else (float(c) for c in tip_vel_m_s)
-        p0, p1, p2 = tip_pos_m.tolist() if isinstance(tip_pos_m, np.ndarray) else (float(c) for c in tip_pos_m)
-        u0, u1, u2 = r00 * v0 + r10 * v1 + r20 * v2, r01 * v0 + r11 * v1 + r21 * v2, r02 * v0 + r12 * v1 + r22 * v2  # Rᵀ v
-        sample = (f0, f1, f2, u0, u1, u2)
-        out, ring = self._out, self._ring
-        # the sample; Rᵀ (0, 0, −1) is gravity's direction in the sensor frame
-        out[:SAMPLE_WIDTH] = (f0, f1, f2, u0, u1, u2, -r20, -r21, -r22, p0, p1, p2)
-        head = self._head
-        if head < 0:  # the first sample: a history of it held still
-            back = (1.0 - np.arange(self._depth))[:, None]  # the sums j samples before: (1 − j) × it
-            ring[:] = (back * np.array(sample))[(-np.arange(self._depth)) % self._depth]  # j back lives in row −j
-            head = self._head = 0
-            self._last_pos = (p0, p1, p2)
-        else:
-            new = self._head = (head + 1) % self._depth
-            s = ring[head].tolist()
-            ring[new] = [a + b for a, b in zip(s, sample)]
-            head = new
-        taps = self._taps
-        np.take(self._ring_flat, self._tap_index[head], out=self._taps_sums)
-        taps[-3:] = (f0, f1, f2)
-        np.dot(self._history_matrix, taps, out=self._history_out)
-        # The tip's displacement since the last sample, in the sensor frame (Rᵀ Δp).
-        q0, q1, q2 = self._last_pos
-        d0, d1, d2 = p0 - q0, p1 - q1, p2 - q2
-        self._last_pos = (p0, p1, p2)
-        s0, s1, s2 = r00 * d0 + r10 * d1 + r20 * d2, r01 * d0 + r11 * d1 + r21 * d2, r02 * d0 + r12 * d1 + r22 * d2
-        xs, ys, zs = [], [], []
-        vector = self.spec.vector_plays
-        for play, width in zip(self._plays, self._widths):
-            a0, a1, a2 = play[0] + s0, play[1] + s1, play[2] + s2
-            if vector:  # one play in the plane across the shaft: its length saturates at the width
-                length = math.sqrt(a0 * a0 + a1 * a1)
-                if length > width:
-                    a0, a1 = a0 * (width / length), a1 * (width / length)
-            else:
-                a0 = width if a0 > width else (-width if a0 < -width else a0)
-                a1 = width if a1 > width else (-width if a1 < -width else a1)
-            a2 = width if a2 > width else (-width if a2 < -width else a2)
-            play[0], play[1], play[2] = a0, a1, a2
-            xs.append(a0 / width)
-            ys.append(a1 / width)
-            zs.append(a2 / width)
-        out[self._plays_at:] = xs + ys + zs  # the plays' layout: (3, widths), scaled to −1 … 1
-        return out
+        """This sample's feature vector (a buffer the next call overwrites): the sample, the
+        history's taps and the plays in a compiled loop (``follower.tfe.kernels.push_sample``,
+        the plain-float arithmetic it replaced, bit for bit), the window means by numpy."""
+        push_sample(_floats(raw_n), _floats(quat_wxyz), _floats(tip_vel_m_s), _floats(tip_pos_m), self._ring,
+                    self._tap_index, self._taps, self._plays, self._widths, self._last_pos, self._head,
+                    self.spec.vector_plays, self._rot, self._out, self._plays_at)
+        np.dot(self._history_matrix, self._taps, out=self._history_out)
+        return self._out
 
     def to_world(self, force_sensor_n: np.ndarray) -> np.ndarray:
         """A force the network gave in the newest sample's sensor frame, in the world frame."""
         g0, g1, g2 = force_sensor_n.tolist()
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = self._r
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = self._rot.tolist()
         return np.array((r00 * g0 + r01 * g1 + r02 * g2, r10 * g0 + r11 * g1 + r12 * g2, r20 * g0 + r21 * g1 + r22 * g2))
+
+
+def _floats(v) -> np.ndarray:
+    """``v`` as the contiguous float64 vector the kernel takes (no copy when it is one)."""
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.flags.c_contiguous:
+        return v
+    return np.ascontiguousarray(v, dtype=np.float64)
 
 
 def features_of_stream(spec: HistorySpec, raw_n: np.ndarray, quat_wxyz: np.ndarray, tip_vel_m_s: np.ndarray,
