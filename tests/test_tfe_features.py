@@ -193,68 +193,21 @@ def test_the_temporal_extractor_is_the_offline_model_in_the_world_frame(tmp_path
 
 # ---------------------------------------------------------------------------------- the compiled push
 
-class PlainFloatFeatures:
-    """One feature vector per sensor sample (see the module docstring); not thread-safe.
-
-    Per sample the small vectors (rotation, velocity, displacement, plays) are plain floats, and
-    the history is one gather and one product: numpy's cost is per call, and a sample has a few
-    dozen numbers."""
-
-    def __init__(self, spec: HistorySpec, out: np.ndarray | None = None) -> None:
-        """``out``: the buffer (spec.width,) the vectors are written into (a network's input,
-        say); one of its own by default."""
-        self.spec = spec
-        lags = spec.lag_samples
-        k = len(lags)
-        self._depth = max(lags) + 1
-        taps = np.array((0,) + lags)
-        rows = (np.arange(self._depth)[:, None] - taps[None, :]) % self._depth
-        self._tap_index = (rows[:, :, None] * 6 + np.arange(6)[None, None, :]).reshape(self._depth, -1)
-        """For each ring row of the newest sample, the flat indices of the newest and the lagged
-        running sums (k + 1 rows of 6)."""
-        # history = M · [sums at the taps (6 (k + 1)), current force (3)]: the window means, less
-        # the current force for the force channels.
-        counts = np.diff(taps).astype(float)
-        m = np.zeros((6 * k, 6 * (k + 1) + 3))
-        for w in range(k):
-            for c in range(6):
-                m[6 * w + c, 6 * w + c] = 1.0 / counts[w]
-                m[6 * w + c, 6 * (w + 1) + c] = -1.0 / counts[w]
-                if c < 3:
-                    m[6 * w + c, 6 * (k + 1) + c] = -1.0
-        self._history_matrix = m
-        self._taps = np.zeros(m.shape[1])
-        self._taps_sums = self._taps[: 6 * (k + 1)]
-        self._plays_at = SAMPLE_WIDTH + 6 * k
-        if out is not None and (out.shape != (spec.width,) or out.dtype != np.float64 or not out.flags.c_contiguous):
-            raise ValueError(f"features: the output buffer must be {spec.width} contiguous float64, got {out.shape} {out.dtype}")
-        self._out = np.zeros(spec.width) if out is None else out
-        self._history_out = self._out[SAMPLE_WIDTH:self._plays_at]
-        self._widths = list(spec.play_widths_m)
-        self._r = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
-        """World ← sensor at the newest sample, row by row."""
-        self.reset()
+class PlainFloatFeatures(TemporalFeatures):
+    """``TemporalFeatures.push`` as it was in plain floats before it was compiled: the reference
+    the compiled push must equal bit for bit."""
 
     def reset(self) -> None:
-        """Forget the history: the next sample is the first."""
         self._ring = np.zeros((self._depth, 6))
-        """Running sums of force (3) and velocity (3), sensor frame, up to and with each sample:
-        a window's mean is the difference of two rows over its length."""
         self._ring_flat = self._ring.reshape(-1)
         self._head = -1
         self._last_pos = (0.0, 0.0, 0.0)
         self._plays = [[0.0, 0.0, 0.0] for _ in self._widths]
-        """Per width, the play's state along sensor x, y, z [m]."""
+        self._r = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 
     @property
-    def rotation_rows(self) -> tuple[float, ...]:
-        """World ← sensor at the newest sample, row by row (9 floats)."""
-        return self._r
-
-    @property
-    def rotation(self) -> np.ndarray:
-        """World ← sensor at the newest sample (a new array)."""
-        return np.array(self._r).reshape(3, 3)
+    def rotation_rows(self) -> list[float]:
+        return list(self._r)
 
     def push(self, raw_n, quat_wxyz, tip_vel_m_s, tip_pos_m) -> np.ndarray:
         """This sample's feature vector (a buffer the next call overwrites)."""
@@ -286,7 +239,7 @@ class PlainFloatFeatures:
             ring[new] = [a + b for a, b in zip(s, sample)]
             head = new
         taps = self._taps
-        np.take(self._ring_flat, self._tap_index[head], out=self._taps_sums)
+        np.take(self._ring_flat, self._tap_index[head], out=self._taps[: self._tap_index.shape[1]])
         taps[-3:] = (f0, f1, f2)
         np.dot(self._history_matrix, taps, out=self._history_out)
         # The tip's displacement since the last sample, in the sensor frame (Rᵀ Δp).
@@ -296,7 +249,7 @@ class PlainFloatFeatures:
         s0, s1, s2 = r00 * d0 + r10 * d1 + r20 * d2, r01 * d0 + r11 * d1 + r21 * d2, r02 * d0 + r12 * d1 + r22 * d2
         xs, ys, zs = [], [], []
         vector = self.spec.vector_plays
-        for play, width in zip(self._plays, self._widths):
+        for play, width in zip(self._plays, self._widths.tolist()):
             a0, a1, a2 = play[0] + s0, play[1] + s1, play[2] + s2
             if vector:  # one play in the plane across the shaft: its length saturates at the width
                 length = math.sqrt(a0 * a0 + a1 * a1)
@@ -324,7 +277,7 @@ def test_the_compiled_push_is_the_plain_float_one_bit_for_bit(vector_plays: bool
         args = (raw[k], quat[k], vel[k], pos[k]) if k % 3 else (tuple(raw[k]), list(quat[k]), tuple(vel[k]), list(pos[k]))
         got, want = compiled.push(*args), plain.push(*args)
         assert got.tobytes() == want.tobytes(), k
-        assert compiled.rotation_rows == list(plain.rotation_rows)
+        assert compiled.rotation_rows == plain.rotation_rows
     compiled.reset()
     plain.reset()
     assert compiled.push(raw[5], quat[5], vel[5], pos[5]).tobytes() == plain.push(raw[5], quat[5], vel[5], pos[5]).tobytes()
