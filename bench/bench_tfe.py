@@ -1,10 +1,12 @@
-"""Cost of one tip-force extraction per sensor sample: the temporal TFE, the thesis' network in
-numpy (what the follower runs) and in torch eager.
+"""Cost of one tip-force extraction per sensor sample: the temporal TFE, the thesis' network as
+the follower runs it (one compiled call), by numpy's products layer by layer, and in torch eager.
 
     python bench/bench_tfe.py [--samples 10000] [--rounds 5]
 
-* thesis, numpy: 7 → 11 × 64 ReLU → 3, random weights exported to the numpy format, one
-  ``NumpyTFE.predict`` per sample;
+* thesis, numpy steps: 7 → 11 × 64 ReLU → 3, random weights exported to the numpy format, the
+  input written and ``NumpyTFE.predict_input_numpy`` per sample (a numpy product per layer);
+* thesis, compiled: the same network, one ``NumpyTFE.predict`` per sample (the compiled
+  forward pass, ``follower.tfe.kernels.forward``);
 * thesis, torch: the same network in torch eager, single threaded, under ``inference_mode``, the
   input tensor made per call (as a loop would have to);
 * temporal: ``TFEExtractor.extract`` of a temporal TFE as ``nima train-tfe`` makes it (its
@@ -15,7 +17,7 @@ numpy (what the follower runs) and in torch eager.
   tare subtracted and its weight tracking (the random samples here are rarely "free").
 
 All run interleaved in the same process on the same samples, one call per sample, as in the
-follower's 2 kHz loop (a 500 µs period). The ratios to the thesis' numpy pass are what to read;
+follower's 2 kHz loop (a 500 µs period). The ratios to the thesis' numpy steps are what to read;
 the microseconds are for this machine. Timings are printed, never asserted.
 """
 
@@ -69,7 +71,15 @@ def main(argv: list[str] | None = None) -> None:
         shipped.add_tare_sample(raw[k], quat[k])
     shipped.finish_tare()
 
-    def run_thesis_numpy() -> float:
+    def run_thesis_steps() -> float:
+        buffer, steps = thesis_np.input, thesis_np.predict_input_numpy
+        t0 = time.perf_counter()
+        for xi in x:
+            buffer[:] = xi
+            steps()
+        return (time.perf_counter() - t0) / n * 1e6
+
+    def run_thesis_compiled() -> float:
         t0 = time.perf_counter()
         for xi in x:
             thesis_np.predict(xi)
@@ -101,8 +111,8 @@ def main(argv: list[str] | None = None) -> None:
     def run_shipped() -> float:
         return per_sample_us(shipped)
 
-    runs = {"thesis, numpy": run_thesis_numpy, "thesis, torch eager": run_thesis_torch, "temporal, extract": run_temporal,
-            "shipped, extract": run_shipped}
+    runs = {"thesis, numpy steps": run_thesis_steps, "thesis, compiled": run_thesis_compiled,
+            "thesis, torch eager": run_thesis_torch, "temporal, extract": run_temporal, "shipped, extract": run_shipped}
     for run in runs.values():  # warm-up
         run()
     times: dict[str, list[float]] = {name: [] for name in runs}
@@ -110,14 +120,14 @@ def main(argv: list[str] | None = None) -> None:
         for name, run in runs.items():
             times[name].append(run())
     medians = {name: statistics.median(t) for name, t in times.items()}
-    base = medians["thesis, numpy"]
+    base = medians["thesis, numpy steps"]
     print(f"{n} single-sample extractions × {args.rounds} rounds; thesis numpy / torch max relative difference {rel:.2e}")
     print(f"temporal TFE: {spec.width} features ({len(spec.lags_s)} windows, {len(spec.play_widths_m)} play widths) "
           f"→ {temporal_cfg.members} × ({temporal_cfg.hidden_layers} × {temporal_cfg.hidden_units} ReLU + linear path), "
           f"averaged → 3")
     for name, value in medians.items():
         rounds = ", ".join(f"{t:.1f}" for t in times[name])
-        print(f"  {name:<20} median {value:7.2f} µs/sample  {value / base:5.2f} × thesis numpy  "
+        print(f"  {name:<20} median {value:7.2f} µs/sample  {value / base:5.2f} × thesis numpy steps  "
               f"{value / 500 * 100:4.1f} % of a 2 kHz period  (rounds {rounds})")
 
 

@@ -284,6 +284,27 @@ def test_an_ensembles_blocks_are_multiplied_alone_and_a_dense_layer_is_not_taken
     np.testing.assert_allclose(np.array([model.predict(xi) for xi in x]), _reference_forward(dense, x), rtol=1e-10, atol=1e-12)
 
 
+def test_the_compiled_single_sample_path_is_the_numpy_one_to_rounding() -> None:
+    """``predict_input`` runs the compiled forward pass (follower/tfe/kernels.py) for networks
+    whose hidden layers share one width, the shipped one among them; numpy's steps otherwise."""
+    from follower.tfe.extractor import SHIPPED_SIM_MODEL
+
+    rng = np.random.default_rng(12)
+    shipped = NumpyTFE.load(SHIPPED_SIM_MODEL)
+    thesis = NumpyTFE(_random_params((64,) * 11))
+    for model in (shipped, thesis):
+        assert model._compiled is not None
+        for _ in range(50):
+            model.input[:] = rng.normal(0.0, 3.0, model.n_inputs)
+            got, want = model.predict_input(), model.predict_input_numpy()
+            assert np.abs(got - want).max() <= 1e-12 * max(np.abs(want).max(), 1.0)
+    uneven = _random_params((16, 8))
+    model = NumpyTFE(uneven)
+    assert model._compiled is None
+    x = rng.normal(size=(20, 7))
+    np.testing.assert_allclose(np.array([model.predict(xi) for xi in x]), _reference_forward(uneven, x), rtol=1e-12, atol=1e-12)
+
+
 def test_early_stopping_restores_the_best_epoch(net) -> None:
     # Targets unrelated to the inputs: the validation loss stops improving at once, and the
     # network then over-fits the training split.

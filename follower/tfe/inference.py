@@ -327,6 +327,25 @@ def _diagonal_blocks(w: np.ndarray, k: int) -> np.ndarray | None:
     return np.ascontiguousarray(blocks) if not np.any(off) else None
 
 
+def _compiled_layers(ws: list[np.ndarray], bs: list[np.ndarray], skip: np.ndarray | None, members: int) -> tuple | None:
+    """The folded layers as ``kernels.forward`` takes them, transposed: (first, its bias,
+    hidden blocks (layers, members, width, width), their biases, last, its bias, skip); None
+    without a hidden layer or when the hidden layers are not all one width."""
+    if len(ws) < 2 or any(w.shape != (ws[0].shape[0], ws[0].shape[0]) for w in ws[1:-1]):
+        return None
+    n_h = ws[0].shape[0]
+    k = members if members > 1 and all(_diagonal_blocks(w, members) is not None for w in ws[1:-1]) else 1
+    width = n_h // k
+    hidden = np.zeros((len(ws) - 2, k, width, width))
+    for layer, w in enumerate(ws[1:-1]):
+        for m in range(k):
+            hidden[layer, m] = w[m * width:(m + 1) * width, m * width:(m + 1) * width].T
+    hidden_b = np.array(bs[1:-1]).reshape(len(ws) - 2, n_h) if len(ws) > 2 else np.zeros((0, n_h))
+    skip_t = np.zeros((ws[0].shape[1], ws[-1].shape[0])) if skip is None else skip.T
+    c = np.ascontiguousarray
+    return (c(ws[0].T), c(bs[0], dtype=float), c(hidden), c(hidden_b, dtype=float), c(ws[-1].T), c(bs[-1], dtype=float), c(skip_t))
+
+
 class NumpyTFE:
     """The TFE forward pass in numpy.
 
@@ -385,6 +404,11 @@ class NumpyTFE:
                 continue
             self._steps.append((np.ascontiguousarray(wb), None, bufs[i] if not (last and widths) else last_in, dest, not last))
 
+        self._compiled = _compiled_layers(ws, bs, self._skip, self.members)
+        """The single-sample path's arrays for ``follower.tfe.kernels.forward`` (None: a network
+        whose hidden layers differ in width, which the numpy steps above serve)."""
+        self._scratch = np.zeros((2, ws[0].shape[0])) if self._compiled is not None else None
+
     @classmethod
     def load(cls, path: str | Path) -> "NumpyTFE":
         return cls(load_params(path))
@@ -401,7 +425,18 @@ class NumpyTFE:
         return self._in_view
 
     def predict_input(self) -> np.ndarray:
-        """The output (3,) for the sample in ``input`` (a new array)."""
+        """The output (3,) for the sample in ``input`` (a new array): one compiled call
+        (``follower.tfe.kernels.forward``) where the network's shape allows, else the numpy
+        steps. The two agree to rounding (numpy's BLAS orders its sums its own way)."""
+        if self._compiled is not None:
+            from follower.tfe.kernels import forward
+
+            forward(self._in_view, *self._compiled, self._scratch, self._out)
+            return self._out.copy()
+        return self.predict_input_numpy()
+
+    def predict_input_numpy(self) -> np.ndarray:
+        """``predict_input`` by numpy's products, layer by layer."""
         dot, matmul, add, maximum = np.dot, np.matmul, np.add, np.maximum
         for wb, bias, src, dest, relu in self._steps:
             if bias is None:

@@ -74,3 +74,51 @@ def push_sample(raw, quat, vel, pos, ring, tap_index, taps, plays, widths, last_
         out[plays_at + i] = a0 / width
         out[plays_at + k + i] = a1 / width
         out[plays_at + 2 * k + i] = a2 / width
+
+
+@kernel("void(float64[::1], float64[:, ::1], float64[::1], float64[:, :, :, ::1], float64[:, ::1], float64[:, ::1], "
+        "float64[::1], float64[:, ::1], float64[:, ::1], float64[::1])")
+def forward(x, first_t, first_b, hidden_t, hidden_b, last_t, last_b, skip_t, h, out):
+    """out ← the network at x: ReLU(W₀x + b₀), then each hidden layer ReLU(W h + b) with W
+    block-diagonal (``hidden_t`` (layers, members, width, width), each block transposed), then
+    W_last h + b_last + S x. Every matrix comes transposed, so that each input's column is
+    added across the outputs in one contiguous pass. ``h`` (2, hidden): scratch."""
+    n_in, n_h = first_t.shape[0], first_t.shape[1]
+    a = h[0]
+    for i in range(n_h):
+        a[i] = first_b[i]
+    for j in range(n_in):
+        xj = x[j]
+        row = first_t[j]
+        for i in range(n_h):
+            a[i] += row[i] * xj
+    for i in range(n_h):
+        if a[i] < 0.0:
+            a[i] = 0.0
+    layers, members, width = hidden_t.shape[0], hidden_t.shape[1], hidden_t.shape[2]
+    for layer in range(layers):
+        src, dst = h[layer % 2], h[(layer + 1) % 2]
+        for i in range(n_h):
+            dst[i] = hidden_b[layer, i]
+        for member in range(members):
+            at = member * width
+            for j in range(width):
+                s = src[at + j]
+                row = hidden_t[layer, member, j]
+                for i in range(width):
+                    dst[at + i] += row[i] * s
+        for i in range(n_h):
+            if dst[i] < 0.0:
+                dst[i] = 0.0
+    src = h[layers % 2]
+    n_out = out.shape[0]
+    for i in range(n_out):
+        out[i] = last_b[i]
+    for j in range(n_h):
+        s = src[j]
+        for i in range(n_out):
+            out[i] += last_t[j, i] * s
+    for j in range(n_in):
+        s = x[j]
+        for i in range(n_out):
+            out[i] += skip_t[j, i] * s
