@@ -34,7 +34,7 @@ from shared.files import save_npz
 from shared.nima import IdentifyConfig
 from shared.console import loop_view
 from shared.presence import Presence
-from shared.realtime import Inbox, LoopClock, RealtimeConfig, RealtimeLoop, TickBudget, warn_refused
+from shared.realtime import Inbox, LoopClock, RealtimeConfig, RealtimeLoop, TickBudget, freeze_startup_objects, warn_refused
 from shared.recording import open_recorder
 from shared.status import RateMeter, SeqGaps, link_counts, loop_figures, refused, status_message
 from shared.status import warm_up as warm_up_status
@@ -197,6 +197,7 @@ def _serve(session, config: FollowerServiceConfig, rig: Rig, extractor, stop: th
 
 
 def _loop(session, config: FollowerServiceConfig, rig: Rig, pipeline: FollowerPipeline, stop: threading.Event, on_status) -> dict:
+    freeze_startup_objects(config.realtime)  # before the first subscription: its samples wait for no collection
     # A paced rig's loop runs at its sensor's rate, which its health is judged against.
     paced_hz = rig.rate_hz if rig.paced and math.isfinite(rig.rate_hz) and rig.rate_hz > 0 else None
     clock = LoopClock(1.0 / paced_hz if paced_hz else 1e-3, spin_s=0.0 if paced_hz else config.loop_spin_s)

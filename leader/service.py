@@ -25,7 +25,7 @@ from shared.files import save_npz
 from shared.nima import FeedbackMethod, RenderConfig
 from shared.console import loop_view
 from shared.presence import Presence
-from shared.realtime import Latest, LoopClock, RealtimeConfig, RealtimeLoop, TickBudget, warn_refused
+from shared.realtime import Latest, LoopClock, RealtimeConfig, RealtimeLoop, TickBudget, freeze_startup_objects, warn_refused
 from shared.recording import open_recorder
 from shared.status import RateMeter, SeqGaps, link_counts, loop_figures, refused, status_message
 from shared.status import warm_up as warm_up_status
@@ -103,6 +103,7 @@ def run_leader(session, config: LeaderServiceConfig, device, grip=None, stop: th
     def on_force(payload: bytes) -> None:
         force.put(clock.now_s(), payload)
 
+    freeze_startup_objects(config.realtime)  # before the first subscription: its samples wait for no collection
     # Drained by the loop at each tick: no Python runs in zenoh's threads for the control streams.
     impedance_ring, force_ring = RingSubscriber(session, keys.impedance(config.arm)), RingSubscriber(session, keys.force(config.arm))
     rings = [(impedance_ring, on_impedance, impedance_seq.superseded), (force_ring, on_force, None)]

@@ -23,6 +23,7 @@ import warnings
 from collections.abc import Callable
 
 import numba
+import numpy as np
 from numba.core.errors import NumbaWarning
 
 
@@ -39,3 +40,12 @@ def kernel(signature: str) -> Callable[[Callable], Callable]:
             return numba.njit(signature, cache=False, nogil=True)(fn)
 
     return compile_
+
+
+def _first_call(values) -> None:
+    """Nothing: called once at import with an array, so that numba's one-time set-up on a
+    process's first call with arrays (about 10 ms, the typing of numpy's arrays) happens here,
+    not at a loop's first tick."""
+
+
+kernel("void(float64[:, :, :, ::1])")(_first_call)(np.zeros((1, 1, 1, 1)))

@@ -358,6 +358,17 @@ class RealtimeLoop:
             pass  # back to what it was: permitted wherever the change was
 
 
+def freeze_startup_objects(config: RealtimeConfig) -> None:
+    """With ``freeze_gc``: collect, then freeze, what the process allocated to start (its
+    imports, compiled kernels, a model's weights: about 10⁵ objects, a collection of tens of
+    ms), before the service subscribes and announces itself. The collection that
+    ``RealtimeLoop.apply`` makes just before the loop then walks only what came after, so the
+    time from the first message in to the first tick that takes it stays short."""
+    if config.freeze_gc:
+        gc.collect()
+        gc.freeze()
+
+
 def make_thread_ordinary() -> None:
     """Put the calling thread under the ordinary scheduler (a helper thread started by a loop
     thread that runs under SCHED_FIFO would otherwise inherit its priority)."""

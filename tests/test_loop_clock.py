@@ -168,3 +168,16 @@ def test_the_loop_gives_way_and_takes_its_priority_back() -> None:
         realtime.take_back(3.0)
         assert not realtime.giving_way and _policy() == (os.SCHED_FIFO, 10) and granted["priority"] == 10
         assert granted["gave_way"] == 1 and granted["gave_way_s"] == pytest.approx(2.0)
+
+
+def test_startup_objects_are_frozen_before_the_services_subscribe_only_when_asked() -> None:
+    """``freeze_startup_objects`` freezes what start-up allocated (the collection before the loop
+    then walks only what came after); with ``freeze_gc`` off it leaves the collector alone."""
+    import subprocess
+
+    code = ("import gc; from shared.realtime import RealtimeConfig, freeze_startup_objects; "
+            "freeze_startup_objects(RealtimeConfig(freeze_gc={on})); print(gc.get_freeze_count() > 0)")
+    for on, frozen in ((True, "True"), (False, "False")):
+        done = subprocess.run([sys.executable, "-c", code.format(on=on)], capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.strip() == frozen
