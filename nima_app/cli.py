@@ -117,13 +117,20 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def _stop_on_signals():
     """An event set by SIGINT or SIGTERM (Ctrl-C, ``docker stop``): the service's loop ends as
     if its duration had passed, so devices close, recordings get their footer and ``--stats``
-    is written."""
+    is written.
+
+    Once the process is exiting (``atexit``: its work is done and written), both signals are
+    ignored: the interpreter's own teardown (zenoh's, numba's) puts the default handlers back,
+    and a stop asked for then, by a supervisor that saw the service still running, killed a
+    process that was already stopping (exit −2 instead of 0). SIGKILL still ends it."""
+    import atexit
     import signal
     import threading
 
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
+    atexit.register(lambda: [signal.signal(signum, signal.SIG_IGN) for signum in (signal.SIGINT, signal.SIGTERM)])
     return stop
 
 

@@ -59,6 +59,11 @@ FOLLOWER_AFTER_LEADER_S = 0.5
 """How long the followers go on after the last leader ended (plus half the round trip, the
 newest command still on its way) before they are stopped: their records then cover every
 leader sample they are compared with, and nobody waits out the rest of their duration."""
+FOLLOWER_MARGIN_S = 6.0
+"""A follower's duration beyond its leader's: longer than the leader's start (its session, a
+relay, finding the follower: about 2 s), half a round trip and ``FOLLOWER_AFTER_LEADER_S``
+together, so that the follower is still running when it is stopped and never ends first (with
+3 s, a follower behind a 600 ms relay ran 12.5-13.0 s of its 13, and ended by itself)."""
 
 
 def run_arms(out_dir: Path, arms: tuple[str, ...], duration_s: float, method: str, seed: int,
@@ -97,7 +102,7 @@ def run_arms(out_dir: Path, arms: tuple[str, ...], duration_s: float, method: st
             peers = [arg for other in arms[:i] for arg in ("--connect", endpoint[other])]
             followers[arm] = subprocess.Popen(
                 _command("follower", "--arm", arm, "--listen", endpoint[arm], *peers, "--method", method, "--seed", str(seed + i),
-                         "--duration-s", str(duration_s + 3.0), *(("--record", str(paths[arm]["follower.npz"])) if record else ()),
+                         "--duration-s", str(duration_s + FOLLOWER_MARGIN_S), *(("--record", str(paths[arm]["follower.npz"])) if record else ()),
                          "--stats", str(paths[arm]["follower.json"]), *follower_extra),
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             procs.append(followers[arm])
