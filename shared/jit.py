@@ -1,16 +1,17 @@
 """Compiled kernels: numba's ``njit``, compiled once per signature and cached on disk.
 
-A few loops of the identification (``shared.nima.kernels``) touch a handful of numbers per
-sample, dozens of times a window: in numpy each of those is a call costing microseconds, in
-compiled code nanoseconds. A kernel here is compiled eagerly, for the one signature it is
-written for, when its module is first imported, never at a call: ``shared.nima.kernels`` is
-imported by the identification process before it reports ready, and by the in-process lab
-before its first window.
+A few loops of the identification (``shared.nima.kernels``) and of the temporal TFE
+(``follower.tfe.kernels``) touch a handful of numbers per sample, dozens of times a window or
+twice a tick: in numpy each of those is a call costing microseconds, in compiled code
+nanoseconds. A kernel here is compiled eagerly, for the one signature it is written for, when
+its module is first imported, never at a call: the identification's kernels are imported when
+a model stream is built (in the identification process before it reports ready, in the lab
+before its first window), the TFE's with the extractor, before the follower's loop starts.
 
 The compiled code is cached beside the source (``__pycache__``), or, where that is not
 writable (a read-only install), in numba's user-wide cache (``NUMBA_CACHE_DIR``, else
-``~/.cache``). Where neither is writable the kernel is compiled in every process that imports
-it (about a second in all, before the loops start) and nothing is written.
+``~/.cache``). Where neither is writable the kernels are compiled in every process that imports
+them (about 4 s in all, before the loops start) and nothing is written.
 
 No ``fastmath``: the kernels do the arithmetic they are written with, in that order, so an
 elementwise kernel gives numpy's answer bit for bit; a sum over samples may round
