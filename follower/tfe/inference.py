@@ -407,7 +407,11 @@ class NumpyTFE:
         self._compiled = _compiled_layers(ws, bs, self._skip, self.members)
         """The single-sample path's arrays for ``follower.tfe.kernels.forward`` (None: a network
         whose hidden layers differ in width, which the numpy steps above serve)."""
-        self._scratch = np.zeros((2, ws[0].shape[0])) if self._compiled is not None else None
+        self._scratch = self._forward = None
+        if self._compiled is not None:
+            from follower.tfe.kernels import forward
+
+            self._scratch, self._forward = np.zeros((2, ws[0].shape[0])), forward
 
     @classmethod
     def load(cls, path: str | Path) -> "NumpyTFE":
@@ -428,10 +432,8 @@ class NumpyTFE:
         """The output (3,) for the sample in ``input`` (a new array): one compiled call
         (``follower.tfe.kernels.forward``) where the network's shape allows, else the numpy
         steps. The two agree to rounding (numpy's BLAS orders its sums its own way)."""
-        if self._compiled is not None:
-            from follower.tfe.kernels import forward
-
-            forward(self._in_view, *self._compiled, self._scratch, self._out)
+        if self._forward is not None:
+            self._forward(self._in_view, *self._compiled, self._scratch, self._out)
             return self._out.copy()
         return self.predict_input_numpy()
 

@@ -236,7 +236,7 @@ class _PackedLaw:
     knot values end to end, so that one gather serves all three."""
 
     __slots__ = ("anchor", "first", "spacing", "last_segment", "start", "values", "steps", "damping",
-                 "damping_steps", "coupling", "cross", "max_stiffness", "force_lo", "force_hi", "first_knot", "last_knot")
+                 "damping_steps", "coupling", "cross", "max_stiffness", "force_lo", "force_hi", "last_knot")
 
     def __init__(self, law: MemoryLaw) -> None:
         axes = law.axes
@@ -257,7 +257,6 @@ class _PackedLaw:
         self.max_stiffness = np.array([a.max_stiffness_n_m for a in axes])
         self.force_lo = np.array([a.force_lo_n for a in axes])
         self.force_hi = np.array([a.force_hi_n for a in axes])
-        self.first_knot = np.array([a.first_knot_m for a in axes])
         self.last_knot = np.array([a.last_knot_m for a in axes])
 
 
@@ -282,7 +281,7 @@ def law_force_batch(law: MemoryLaw, pos_m: np.ndarray, vel_m_s: np.ndarray) -> n
     out = np.empty((len(pos), N_AXES))
     law_force(pos, vel, p.anchor, p.first, p.spacing, p.last_segment, p.start, p.values, p.steps, p.damping,
               p.damping_steps, p.coupling, p.cross, p.max_stiffness, p.force_lo, p.force_hi, law.normal_axis,
-              float(law.normal_sign), float(law.contact_n), p.first_knot, p.last_knot, float(law.place_m), out)
+              float(law.normal_sign), float(law.contact_n), p.last_knot, float(law.place_m), out)
     return out
 
 
@@ -365,6 +364,8 @@ class MemoryIdentifier:
         self._accumulate(t_s[start:], kin[start:], force_n[start:])
 
     def _accumulate(self, t_s: np.ndarray, kin: np.ndarray, force_n: np.ndarray) -> None:
+        from shared.nima.kernels.memory import accumulate_band
+
         if not len(t_s):
             return
         previous = self._t_last if self._t_last is not None else t_s[0]
@@ -373,7 +374,6 @@ class MemoryIdentifier:
             return
         # Each sample weighs exp(−age/τ) at the batch's end; what was there before decays.
         decay = math.exp(-max(self._t_last - previous, 0.0) / self.config.forgetting_s)
-        from shared.nima.kernels.memory import accumulate_band
         weights = np.exp(-(self._t_last - t_s) / self.config.forgetting_s)
         accumulate_band(self._gram, self._cross, np.ascontiguousarray(kin[:, 0, :] - self._anchor),
                         np.ascontiguousarray(kin[:, 1, :]), np.ascontiguousarray(force_n), weights, decay, self._u0,

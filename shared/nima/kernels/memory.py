@@ -111,12 +111,13 @@ def accumulate_band(gram, cross, u, du, force, weights, decay, u0, spacing, knot
 
 
 @kernel(f"void({_A2}, {_A2}, {_A1}, {_A1}, {_A1}, {_I1}, {_I1}, {_A1}, {_A1}, {_A1}, {_A1}, {_A2}, {_A2}, "
-        f"{_A1}, {_A1}, {_A1}, int64, {_F}, {_F}, {_A1}, {_A1}, {_F}, {_A2})")
+        f"{_A1}, {_A1}, {_A1}, int64, {_F}, {_F}, {_A1}, {_F}, {_A2})")
 def law_force(pos, vel, anchor, first, spacing, last_segment, start, values, steps, damping, damping_steps,
               coupling, cross, max_stiffness, force_lo, force_hi, normal, normal_sign, contact_n,
-              first_knot, last_knot, place_m, out):
+              last_knot, place_m, out):
     """out (n, 3) ← the law's force at positions pos (n, 3) [m] and velocities vel (n, 3) [m/s];
-    the arguments are ``memory._PackedLaw``'s arrays and the law's gates (``normal`` −1: none)."""
+    the arguments are ``memory._PackedLaw``'s arrays (``first``: each axis' first knot, where
+    the lateral place gate also starts) and the law's gates (``normal`` −1: none)."""
     n_axes = anchor.shape[0]
     u = np.empty(n_axes)
     g = np.empty(n_axes)
@@ -139,7 +140,7 @@ def law_force(pos, vel, anchor, first, spacing, last_segment, start, values, ste
             gate = min(max(normal_sign * g[normal] / contact_n, 0.0), 1.0)
             for j in range(n_axes):
                 if j != normal:
-                    outside = max(max(first_knot[j] - u[j], u[j] - last_knot[j]), 0.0)
+                    outside = max(max(first[j] - u[j], u[j] - last_knot[j]), 0.0)
                     gate = gate * max(1.0 - outside / place_m, 0.0)
             for j in range(n_axes):
                 if j != normal:
